@@ -7,13 +7,13 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
-from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.distributions import Normal
 from torch.nn import functional as F
 
-from sb3_meso.meso.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SACPolicy
+from sb3_meso.meso.policies import CnnPolicy, EnsembleContinuousCritic, MlpPolicy, MultiInputPolicy, SACPolicy
 
 SelfMeSO = TypeVar("SelfMeSO", bound="MeSO")
 
@@ -39,10 +39,11 @@ def _check_ratio_clip(ratio_clip: Any) -> tuple[float, float]:
     return lo, hi
 
 
-def _check_n_ratio_samples(n_ratio_samples: Any) -> int:
+def _check_n_ratio_samples(n_ratio_samples: Any, beta: float) -> int:
     if isinstance(n_ratio_samples, bool) or not isinstance(n_ratio_samples, (int, np.integer)) or n_ratio_samples < 1:
         raise ValueError(f"`n_ratio_samples` must be an int >= 1, got {n_ratio_samples!r}")
-    if n_ratio_samples == 1:
+    # With beta = 0 the ratio does not enter the loss, so there is nothing to warn about.
+    if n_ratio_samples == 1 and beta > 0:
         warnings.warn(
             "MeSO: n_ratio_samples=1 cannot estimate log Z(s), so the importance ratio pi_Q/pi is always 1 "
             "and the actor loss reduces to SAC's with alpha scaled by (1 - beta). Use n_ratio_samples >= 2 "
@@ -67,6 +68,13 @@ def _repeat_obs(obs: PyTorchObs, n_repeats: int) -> PyTorchObs:
     if isinstance(obs, dict):
         return {key: _repeat_obs(value, n_repeats) for key, value in obs.items()}  # type: ignore[misc]
     return obs.repeat(n_repeats, *([1] * (obs.ndim - 1)))
+
+
+def _q_values(critic: ContinuousCritic, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+    """The critics' Q-values as one ``(batch, n_critics)`` tensor, for either critic layout."""
+    if isinstance(critic, EnsembleContinuousCritic):
+        return critic.q_values(obs, actions)
+    return th.cat(critic(obs, actions), dim=1)
 
 
 def _squashed_log_prob(gaussian: Normal, gaussian_actions: th.Tensor) -> th.Tensor:
@@ -203,7 +211,7 @@ class MeSO(SAC):
         self.alpha_prime_weight = _check_non_negative("alpha_prime_weight", alpha_prime_weight)
         self.alpha_prime_schedule = _check_alpha_prime_schedule(alpha_prime_schedule)
         self.ratio_clip = _check_ratio_clip(ratio_clip)
-        self.n_ratio_samples = _check_n_ratio_samples(n_ratio_samples)
+        self.n_ratio_samples = _check_n_ratio_samples(n_ratio_samples, self.beta)
         super().__init__(
             policy,
             env,
@@ -235,6 +243,11 @@ class MeSO(SAC):
             _init_setup_model=_init_setup_model,
         )
 
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        # ``load`` restores attributes from JSON, where the ``ratio_clip`` tuple became a list.
+        self.ratio_clip = _check_ratio_clip(self.ratio_clip)
+
     def alpha_prime_factor(self, progress_remaining: float | None = None) -> float:
         """
         ``alpha' / alpha = alpha_prime_weight * schedule(progress_remaining)`` (Appendix C, Table III).
@@ -253,7 +266,9 @@ class MeSO(SAC):
             multiplier = float(self.alpha_prime_schedule(progress_remaining))  # type: ignore[operator]
         return self.alpha_prime_weight * multiplier
 
-    def _importance_ratio(self, log_prob_pi: th.Tensor, q_values: th.Tensor, ent_coef: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def _importance_ratio(
+        self, log_prob_pi: th.Tensor, q_values: th.Tensor, ent_coef: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
         """
         Clipped, self-normalised importance ratio ``w = pi_Q(a_1|s) / pi(a_1|s)`` (Eq. 15, Remark 2).
 
@@ -327,13 +342,13 @@ class MeSO(SAC):
 
             with th.no_grad():
                 next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
-                next_q_values = th.cat(self.critic_target(replay_data.next_observations, next_actions), dim=1)
+                next_q_values = _q_values(self.critic_target, replay_data.next_observations, next_actions)
                 next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
                 # Eq. (17): the entropy term of the target uses alpha', not alpha
                 next_q_values = next_q_values - alpha_prime * next_log_prob.reshape(-1, 1)
                 target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
 
-            # Eq. (18)
+            # Eq. (18), summed over the critics
             current_q_values = self.critic(replay_data.observations, replay_data.actions)
             critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
             assert isinstance(critic_loss, th.Tensor)
@@ -343,26 +358,21 @@ class MeSO(SAC):
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            # Eq. (15)/(16), multiplied through by alpha
+            # Eq. (15)/(16), multiplied through by alpha: alpha * log pi - beta * alpha * w * log pi - Qmin
             if n_ratio_samples > 1:
                 min_qf_pi, ratio, clip_fraction = self._actor_q_and_ratio(
                     replay_data.observations, actions_pi, log_prob, gaussian_pi, ent_coef
                 )
+            else:
+                q_values_pi = _q_values(self.critic, replay_data.observations, actions_pi)
+                min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
+                # K = 1: the self-normalised ratio is exactly 1
+                ratio, clip_fraction = th.ones_like(min_qf_pi), th.zeros((), device=self.device)
+            stats["q_mean"].append(min_qf_pi.detach().mean())
+            if self.beta > 0:
                 stats["ratio_mean"].append(ratio.mean())
                 stats["ratio_clip_fraction"].append(clip_fraction)
-            else:
-                q_values_pi = th.cat(self.critic(replay_data.observations, actions_pi), dim=1)
-                min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
-                ratio = None
-                if self.beta > 0:
-                    # K = 1: the self-normalised ratio is exactly 1
-                    stats["ratio_mean"].append(th.ones((), device=self.device))
-                    stats["ratio_clip_fraction"].append(th.zeros((), device=self.device))
-            stats["q_mean"].append(min_qf_pi.detach().mean())
-
-            if self.beta > 0:
-                # alpha * log pi - beta * alpha * w * log pi - Qmin
-                log_prob_weight = ent_coef * (1 - self.beta * (1.0 if ratio is None else ratio))
+                log_prob_weight = ent_coef * (1 - self.beta * ratio)
             else:
                 log_prob_weight = ent_coef
             actor_loss = (log_prob_weight * log_prob - min_qf_pi).mean()
@@ -390,22 +400,24 @@ class MeSO(SAC):
         ent_coef: th.Tensor,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """
-        ``Qmin(s, a_1)`` (with gradient through ``a_1``) and the ratio ``w`` with its clip fraction, from one
-        batched critic call on ``a_1`` and ``K - 1`` further draws ``a_2..a_K`` from the same ``pi(.|s)``
-        (no second actor pass).
+        ``Qmin(s, a_1)`` (with gradient through ``a_1``) and the ratio ``w`` with its clip fraction, from
+        ``a_1`` and ``K - 1`` further draws ``a_2..a_K`` from the same ``pi(.|s)`` (no second actor pass).
+
+        The ``K - 1`` extra actions go through the critic in one batched call without autograd: evaluating
+        them in the same call as ``a_1`` would carry them through the backward pass too (measured slower).
         """
-        n_samples = self.n_ratio_samples
+        n_extra = self.n_ratio_samples - 1
         batch_size, action_dim = actions_pi.shape
+        min_q_pi = _q_values(self.critic, observations, actions_pi).min(dim=1, keepdim=True).values
         with th.no_grad():
-            gaussian_extra = gaussian_pi.sample((n_samples - 1,))
-            actions_extra = th.tanh(gaussian_extra).reshape(-1, action_dim)
+            gaussian_extra = gaussian_pi.sample((n_extra,))
             log_prob_extra = _squashed_log_prob(gaussian_pi, gaussian_extra)
-        all_actions = th.cat([actions_pi, actions_extra], dim=0)
-        q_values = th.cat(self.critic(_repeat_obs(observations, n_samples), all_actions), dim=1)
-        min_q = th.min(q_values, dim=1).values.reshape(n_samples, batch_size)
-        log_prob_all = th.cat([log_prob.detach().reshape(1, -1), log_prob_extra], dim=0)
-        ratio, clip_fraction = self._importance_ratio(log_prob_all, min_q.detach(), ent_coef)
-        return min_q[0].reshape(-1, 1), ratio, clip_fraction
+            actions_extra = th.tanh(gaussian_extra).reshape(-1, action_dim)
+            q_extra = _q_values(self.critic, _repeat_obs(observations, n_extra), actions_extra).min(dim=1).values
+            min_q = th.cat([min_q_pi.reshape(1, -1), q_extra.reshape(n_extra, batch_size)], dim=0)
+            log_prob_all = th.cat([log_prob.reshape(1, -1), log_prob_extra], dim=0)
+            ratio, clip_fraction = self._importance_ratio(log_prob_all, min_q, ent_coef)
+        return min_q_pi, ratio, clip_fraction
 
     def _record_stats(self, stats: dict[str, list[th.Tensor]]) -> None:
         means = th.stack([th.stack(values).float().mean() for values in stats.values()]).tolist()
@@ -430,4 +442,3 @@ class MeSO(SAC):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-

@@ -1,0 +1,149 @@
+"""
+Time one gradient step (``train(gradient_steps=1)``, as ``learn`` calls it) of SB3 SAC and MeSO in one process.
+
+    python benchmarks/step_time.py                       # HalfCheetah-v5 sizes, batch 256, 1 thread
+    python benchmarks/step_time.py --batch-sizes 256 1024 --envs HalfCheetah-v5 Humanoid-v5
+
+The variants are timed in interleaved rounds (SAC, MeSO, ..., SAC, MeSO, ...) after a warm-up, so that a change
+in machine load hits all of them alike; the figure is the median over rounds of the mean ms per step in a round.
+The replay buffer holds random transitions of the env's shapes: the cost of a step does not depend on the data.
+"""
+
+import argparse
+import platform
+import statistics
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import stable_baselines3
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+import sb3_meso
+from sb3_meso import MeSO
+
+VARIANTS: dict[str, Callable[[gym.spaces.Space, gym.spaces.Space], OffPolicyAlgorithm]] = {}
+
+
+def variant(name: str):
+    def register(factory):
+        VARIANTS[name] = factory
+        return factory
+
+    return register
+
+
+@variant("SB3 SAC")
+def _sac(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
+    return SAC("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0)
+
+
+@variant("MeSO (SB3 layout)")
+def _meso_sb3_layout(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
+    policy_kwargs = dict(ensemble_critic=False)
+    return MeSO("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0, policy_kwargs=policy_kwargs)
+
+
+@variant("MeSO (fast path)")
+def _meso_fast(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
+    return MeSO("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0)
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def fill_buffer(model: OffPolicyAlgorithm, n_transitions: int) -> None:
+    rng = np.random.default_rng(0)
+    buffer = model.replay_buffer
+    assert buffer is not None
+    obs_shape, action_dim = buffer.obs_shape, buffer.action_dim
+    buffer.observations[:n_transitions] = rng.standard_normal((n_transitions, 1, *obs_shape))
+    buffer.next_observations[:n_transitions] = rng.standard_normal((n_transitions, 1, *obs_shape))
+    buffer.actions[:n_transitions] = rng.uniform(-1, 1, (n_transitions, 1, action_dim))
+    buffer.rewards[:n_transitions] = rng.standard_normal((n_transitions, 1))
+    buffer.pos = n_transitions
+
+
+def prepare(name: str, env_id: str, batch_size: int) -> OffPolicyAlgorithm:
+    env = gym.make(env_id)
+    model = VARIANTS[name](env, batch_size)
+    fill_buffer(model, 10_000)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    model._current_progress_remaining = 0.5
+    return model
+
+
+CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
+
+
+def time_steps(model: OffPolicyAlgorithm, n_steps: int, clock: Callable[[], float] = time.perf_counter) -> float:
+    """Mean milliseconds per ``train(1)`` call over ``n_steps`` calls."""
+    start = clock()
+    for _ in range(n_steps):
+        model.train(gradient_steps=1, batch_size=model.batch_size)
+    return (clock() - start) * 1000 / n_steps
+
+
+def benchmark(
+    env_id: str, batch_size: int, n_steps: int, n_rounds: int, n_warmup: int, clock: str = "wall"
+) -> dict[str, float]:
+    models = {name: prepare(name, env_id, batch_size) for name in VARIANTS}
+    for model in models.values():
+        time_steps(model, n_warmup)
+    rounds: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(n_rounds):
+        for name, model in models.items():
+            rounds[name].append(time_steps(model, n_steps, CLOCKS[clock]))
+    return {name: statistics.median(times) for name, times in rounds.items()}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", nargs="+", default=["HalfCheetah-v5"], help="env ids whose space sizes are used")
+    parser.add_argument("--batch-sizes", nargs="+", type=int, default=[256])
+    parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
+    parser.add_argument("--steps", type=int, default=200, help="gradient steps per round")
+    parser.add_argument("--rounds", type=int, default=7, help="interleaved timing rounds (median is reported)")
+    parser.add_argument("--warmup", type=int, default=50, help="untimed gradient steps per variant first")
+    parser.add_argument(
+        "--clock",
+        choices=list(CLOCKS),
+        default="wall",
+        help="wall: elapsed time (the figure to report); cpu: this thread's CPU time (steadier on a loaded machine)",
+    )
+    args = parser.parse_args(argv)
+
+    th.set_num_threads(args.threads)
+    print(
+        f"torch {th.__version__}, stable-baselines3 {stable_baselines3.__version__}, sb3-meso {sb3_meso.__version__}, "
+        f"{th.get_num_threads()} torch thread(s), CPU: {cpu_name()}"
+    )
+    print(
+        f"{args.rounds} rounds x {args.steps} steps after {args.warmup} warm-up steps; "
+        f"median {args.clock}-clock ms per gradient step"
+    )
+    header = f"{'env':<16} {'batch':>5}  {'variant':<24} {'ms/step':>8}  {'/ SB3 SAC':>9}"
+    print(header)
+    print("-" * len(header))
+    for env_id in args.envs:
+        for batch_size in args.batch_sizes:
+            times = benchmark(env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock)
+            baseline = times["SB3 SAC"]
+            for name, ms in times.items():
+                print(f"{env_id:<16} {batch_size:>5}  {name:<24} {ms:>8.2f}  {ms / baseline:>9.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,339 @@
+"""
+The paper's measures (spec section 6) as a Stable-Baselines3 callback.
+
+:class:`PaperMetricsCallback` works with any SB3 algorithm. Every ``eval_freq`` environment steps (and once before
+training and once at its end) it runs deterministic episodes on a separate evaluation env and records
+
+- ``mean_return``: mean undiscounted episode return (Fig. 4),
+- ``action_smoothness``: ``mean_t mean_i |a_t,i - a_{t-1,i}|`` per episode, in the env's action units, averaged over
+  the episodes (Fig. 5),
+- ``ctrl_reward``: the per-episode sum of ``info["reward_ctrl"]``, averaged over episodes (Table II; NaN when the env
+  does not provide it),
+- ``policy_std``: mean std of the Gaussian policy over a batch of states (Fig. 6; NaN for deterministic policies),
+- ``q_min_mean``: mean ``min_j Q_j(s, a)`` over a replay batch ``(s, a)`` (Fig. 7; NaN without twin/continuous critics).
+
+For off-policy algorithms the batch of states is a replay batch; for on-policy ones (no replay buffer) it is the
+states visited in the evaluation episodes. Replay samples are drawn with the global NumPy RNG saved and restored, so
+adding the callback does not change the training run.
+
+The values go to SB3's logger under ``paper/`` (so TensorBoard shows them when enabled) and, one row per
+evaluation, to ``<results_dir>/evaluations.csv``. The per-step action differences ``|a_t - a_{t-1}|`` of the first
+episode of the latest evaluation go to ``<results_dir>/action_diffs.csv`` (input of the Fig. 5 heatmap).
+
+File formats (plain CSV with a header row):
+
+``evaluations.csv``
+    ``timesteps, wall_time_s, n_episodes, mean_return, std_return, mean_ep_length, action_smoothness, ctrl_reward,
+    policy_std, q_min_mean`` (empty field = not available)
+``action_diffs.csv``
+    ``timesteps, step, d_0, ..., d_{n-1}``: row ``step = t`` holds ``|a_t,i - a_{t-1,i}|`` for ``t = 1..T-1``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, sync_envs_normalization
+
+EVALUATION_FIELDS = (
+    "timesteps",
+    "wall_time_s",
+    "n_episodes",
+    "mean_return",
+    "std_return",
+    "mean_ep_length",
+    "action_smoothness",
+    "ctrl_reward",
+    "policy_std",
+    "q_min_mean",
+)
+EVALUATIONS_FILE = "evaluations.csv"
+ACTION_DIFFS_FILE = "action_diffs.csv"
+
+
+def action_differences(actions: np.ndarray) -> np.ndarray:
+    """
+    Per-step absolute differences of consecutive actions.
+
+    :param actions: the actions of one episode, shape ``(T, action_dim)`` (or ``(T,)``)
+    :return: ``|a_t - a_{t-1}|`` for ``t = 1..T-1``, shape ``(T - 1, action_dim)``
+    """
+    actions = np.asarray(actions, dtype=np.float64)
+    actions = actions.reshape(len(actions), -1)
+    return np.abs(np.diff(actions, axis=0))
+
+
+def action_smoothness(actions: np.ndarray) -> float:
+    """
+    The paper's action smoothness of one episode: ``mean_t mean_i |a_t,i - a_{t-1,i}|`` (lower is smoother).
+
+    :param actions: the actions of one episode, shape ``(T, action_dim)``
+    :return: the mean absolute difference of consecutive actions, NaN when ``T < 2``
+    """
+    diffs = action_differences(actions)
+    return float(diffs.mean()) if diffs.size else math.nan
+
+
+def _to_vec_env(env: gym.Env | VecEnv) -> VecEnv:
+    if isinstance(env, VecEnv):
+        if env.num_envs != 1:
+            raise ValueError(f"eval_env must hold a single environment, got num_envs={env.num_envs}")
+        return env
+    return DummyVecEnv([lambda: Monitor(env)])
+
+
+def _state_batch(model: BaseAlgorithm, batch_size: int) -> tuple[Any, th.Tensor | None] | None:
+    """A replay batch ``(observations, actions)`` drawn without touching NumPy's global RNG stream, or None."""
+    replay_buffer = getattr(model, "replay_buffer", None)
+    if replay_buffer is None or replay_buffer.size() == 0:
+        return None
+    state = np.random.get_state()
+    try:
+        samples = replay_buffer.sample(batch_size, env=model.get_vec_normalize_env())
+    finally:
+        np.random.set_state(state)
+    return samples.observations, samples.actions
+
+
+def policy_std(model: BaseAlgorithm, observations: Any) -> float:
+    """
+    Mean standard deviation of the policy's Gaussian (before any tanh squashing) over a batch of states.
+
+    :param model: an SB3 model (SAC/MeSO-style actor, or an ``ActorCriticPolicy`` such as PPO's)
+    :param observations: a batch of observations as a tensor (or dict of tensors) on the model's device
+    :return: the mean std over states and action dimensions; NaN for policies without a Gaussian
+    """
+    policy = model.policy
+    with th.no_grad():
+        actor = getattr(policy, "actor", None)
+        if actor is not None and hasattr(actor, "get_action_dist_params"):
+            mean_actions, log_std, kwargs = actor.get_action_dist_params(observations)
+            dist = actor.action_dist.proba_distribution(mean_actions, log_std, **kwargs)
+        elif hasattr(policy, "get_distribution"):
+            dist = policy.get_distribution(observations)
+        else:
+            return math.nan
+        normal = getattr(dist, "distribution", None)
+        if not isinstance(normal, th.distributions.Normal):
+            return math.nan
+        return float(normal.stddev.mean().item())
+
+
+def mean_q_min(model: BaseAlgorithm, observations: Any, actions: th.Tensor) -> float:
+    """
+    Mean over a batch of ``Qmin(s, a) = min_j Q_j(s, a)`` (twin critics; a single critic gives its own value).
+
+    :param model: an SB3 model with a continuous critic (SAC, MeSO, TD3, DDPG)
+    :param observations: batch of observations (tensor or dict of tensors) on the model's device
+    :param actions: the batch's actions, as stored in the replay buffer (scaled to [-1, 1] for Box actions)
+    :return: the mean of ``Qmin``; NaN when the policy has no such critic
+    """
+    critic = getattr(model.policy, "critic", None)
+    if critic is None or not hasattr(critic, "n_critics"):
+        return math.nan
+    with th.no_grad():
+        q_values = th.cat(critic(observations, actions), dim=1)
+        return float(q_values.min(dim=1).values.mean().item())
+
+
+def _fmt(value: float) -> str:
+    return "" if value is None or (isinstance(value, float) and math.isnan(value)) else repr(float(value))
+
+
+class PaperMetricsCallback(BaseCallback):
+    """
+    Evaluate the deterministic policy on a separate env at a fixed interval and record the paper's measures.
+
+    :param eval_env: the evaluation environment (a single gym env, or a VecEnv holding one env). Use the same
+        wrappers as for training (``VecNormalize`` statistics are synchronised from the training env).
+    :param eval_freq: evaluate every ``eval_freq`` environment steps (``model.num_timesteps``, summed over envs);
+        ``<= 0`` evaluates only before and after training
+    :param n_eval_episodes: number of episodes per evaluation
+    :param results_dir: folder for ``evaluations.csv`` and ``action_diffs.csv``; None writes no files
+    :param batch_size: size of the replay batch for ``policy_std`` and ``q_min_mean`` (default: the model's
+        ``batch_size``, else 256)
+    :param deterministic: use deterministic actions in the evaluation episodes
+    :param eval_at_start: also evaluate before the first step (timestep 0)
+    :param verbose: 1 prints one line per evaluation
+    """
+
+    def __init__(
+        self,
+        eval_env: gym.Env | VecEnv,
+        eval_freq: int = 10_000,
+        n_eval_episodes: int = 5,
+        results_dir: str | os.PathLike | None = None,
+        batch_size: int | None = None,
+        deterministic: bool = True,
+        eval_at_start: bool = True,
+        verbose: int = 0,
+    ):
+        super().__init__(verbose=verbose)
+        if n_eval_episodes < 1:
+            raise ValueError(f"n_eval_episodes must be >= 1, got {n_eval_episodes}")
+        self.eval_env = _to_vec_env(eval_env)
+        self.eval_freq = int(eval_freq)
+        self.n_eval_episodes = int(n_eval_episodes)
+        self.results_dir = None if results_dir is None else Path(results_dir)
+        self.batch_size = batch_size
+        self.deterministic = deterministic
+        self.eval_at_start = eval_at_start
+        self.records: list[dict[str, float]] = []
+        self.last_action_diffs: np.ndarray | None = None
+        self._next_eval = 0
+        self._start_time = 0.0
+        self._last_eval_timestep: int | None = None
+
+    # --- SB3 hooks -------------------------------------------------------------------------------------------
+    def _init_callback(self) -> None:
+        if self.results_dir is not None:
+            self.results_dir.mkdir(parents=True, exist_ok=True)
+            with open(self.results_dir / EVALUATIONS_FILE, "w", newline="") as f:
+                csv.writer(f).writerow(EVALUATION_FIELDS)
+
+    def _on_training_start(self) -> None:
+        self._start_time = time.perf_counter()
+        self._next_eval = self.num_timesteps + self.eval_freq if self.eval_freq > 0 else math.inf
+        if self.eval_at_start:
+            self.evaluate()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next_eval:
+            while self._next_eval <= self.num_timesteps:
+                self._next_eval += self.eval_freq
+            self.evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        # May be called twice (the zoo's ExperimentManager calls its first callback's on_training_end again).
+        if self._last_eval_timestep != self.num_timesteps:
+            self.evaluate()
+
+    # --- measures -----------------------------------------------------------------------------------------
+    def _run_episodes(self) -> tuple[list[float], list[int], list[float], list[float], list[np.ndarray], list[Any]]:
+        """Run ``n_eval_episodes`` episodes; return returns, lengths, smoothness, ctrl sums, episode actions, obs."""
+        env = self.eval_env
+        returns: list[float] = []
+        lengths: list[int] = []
+        smoothness: list[float] = []
+        ctrl: list[float] = []
+        episode_actions: list[np.ndarray] = []
+        visited: list[Any] = []
+        obs = env.reset()
+        for _ in range(self.n_eval_episodes):
+            states = None
+            episode_start = np.ones((1,), dtype=bool)
+            actions: list[np.ndarray] = []
+            total_reward, total_ctrl, has_ctrl, length = 0.0, 0.0, False, 0
+            while True:
+                visited.append(obs)
+                action, states = self.model.predict(
+                    obs, state=states, episode_start=episode_start, deterministic=self.deterministic
+                )
+                obs, rewards, dones, infos = env.step(action)
+                actions.append(np.asarray(action[0], dtype=np.float64).reshape(-1))
+                total_reward += float(rewards[0])
+                length += 1
+                info = infos[0]
+                if "reward_ctrl" in info:
+                    has_ctrl = True
+                    total_ctrl += float(info["reward_ctrl"])
+                episode_start = dones
+                if dones[0]:
+                    # Monitor's record holds the return before any reward-changing wrapper (as evaluate_policy does).
+                    episode = info.get("episode")
+                    returns.append(float(episode["r"]) if episode is not None else total_reward)
+                    lengths.append(int(episode["l"]) if episode is not None else length)
+                    break
+            episode_array = np.stack(actions)
+            episode_actions.append(episode_array)
+            smoothness.append(action_smoothness(episode_array))
+            ctrl.append(total_ctrl if has_ctrl else math.nan)
+        return returns, lengths, smoothness, ctrl, episode_actions, visited
+
+    def _batch_measures(self, visited: list[Any]) -> tuple[float, float]:
+        model = self.model
+        batch_size = self.batch_size or int(getattr(model, "batch_size", 256) or 256)
+        batch = _state_batch(model, batch_size)
+        if batch is not None:
+            observations, actions = batch
+            return policy_std(model, observations), mean_q_min(model, observations, actions)
+        if getattr(model, "replay_buffer", None) is not None:
+            return math.nan, math.nan  # off-policy, but nothing stored yet
+        if isinstance(visited[0], dict):
+            stacked: Any = {key: np.concatenate([o[key] for o in visited]) for key in visited[0]}
+        else:
+            stacked = np.concatenate(visited)
+        observations, _ = model.policy.obs_to_tensor(stacked)
+        return policy_std(model, observations), math.nan
+
+    def evaluate(self) -> dict[str, float]:
+        """
+        Run one evaluation now, log it and append it to the results file.
+
+        :return: the recorded values (see ``EVALUATION_FIELDS``)
+        """
+        if self.model.get_vec_normalize_env() is not None:
+            try:
+                sync_envs_normalization(self.training_env, self.eval_env)
+            except AttributeError as e:
+                raise AssertionError("Training and eval env are not wrapped the same way") from e
+        self.model.policy.set_training_mode(False)
+        returns, lengths, smoothness, ctrl, episode_actions, visited = self._run_episodes()
+        std, q_min = self._batch_measures(visited)
+        ctrl_values = [c for c in ctrl if not math.isnan(c)]
+        record = {
+            "timesteps": int(self.num_timesteps),
+            "wall_time_s": time.perf_counter() - self._start_time,
+            "n_episodes": len(returns),
+            "mean_return": float(np.mean(returns)),
+            "std_return": float(np.std(returns)),
+            "mean_ep_length": float(np.mean(lengths)),
+            "action_smoothness": float(np.nanmean(smoothness)) if not np.all(np.isnan(smoothness)) else math.nan,
+            "ctrl_reward": float(np.mean(ctrl_values)) if ctrl_values else math.nan,
+            "policy_std": std,
+            "q_min_mean": q_min,
+        }
+        self.records.append(record)
+        self._last_eval_timestep = self.num_timesteps
+        self.last_action_diffs = action_differences(episode_actions[0])
+
+        for key in EVALUATION_FIELDS[3:]:
+            if not math.isnan(record[key]):
+                self.logger.record(f"paper/{key}", record[key])
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.num_timesteps)
+        if self.verbose >= 1:
+            print(
+                f"Eval num_timesteps={self.num_timesteps}, return={record['mean_return']:.2f} "
+                f"+/- {record['std_return']:.2f}, smoothness={record['action_smoothness']:.4f}"
+            )
+        if self.results_dir is not None:
+            self._write(record)
+        return record
+
+    def _write(self, record: dict[str, float]) -> None:
+        assert self.results_dir is not None and self.last_action_diffs is not None
+        with open(self.results_dir / EVALUATIONS_FILE, "a", newline="") as f:
+            csv.writer(f).writerow(
+                [record[k] if k in ("timesteps", "n_episodes") else _fmt(record[k]) for k in EVALUATION_FIELDS]
+            )
+        diffs = self.last_action_diffs
+        tmp = self.results_dir / (ACTION_DIFFS_FILE + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["timesteps", "step", *[f"d_{i}" for i in range(diffs.shape[1])]])
+            for step, row in enumerate(diffs, start=1):
+                writer.writerow([self.num_timesteps, step, *[repr(float(v)) for v in row]])
+        os.replace(tmp, self.results_dir / ACTION_DIFFS_FILE)

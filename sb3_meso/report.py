@@ -1,0 +1,380 @@
+"""
+``sb3-meso report RESULTS_DIR``: a Markdown report and the paper's figures from the files ``sb3-meso compare`` wrote.
+
+For each environment, a table with one row per algorithm:
+
+- *final return*: mean over seeds of the last evaluation's ``mean_return`` (after the full budget), with a 95%
+  percentile-bootstrap confidence interval over seeds (``scipy.stats.bootstrap``, 10000 resamples, fixed seed) and
+  the interquartile mean (``scipy.stats.trim_mean(x, 0.25)``, as rliable computes it) when there are at least
+  ``IQM_MIN_SEEDS`` seeds;
+- *action smoothness* and *control reward* of the last evaluation, mean over seeds;
+- *wall time* of a run (``run.json``), mean over seeds.
+
+Figures (PNG, under ``figures/``): learning curves with 95% bootstrap bands (Fig. 4), heatmaps of
+``|a_t - a_{t-1}|`` of one evaluation episode per algorithm (Fig. 5), policy std (Fig. 6) and ``Qmin`` (Fig. 7) over
+training. ``summary.csv`` holds the table's numbers unrounded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from sb3_meso._grid import RUN_FILE
+from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
+
+IQM_MIN_SEEDS = 5
+CONFIDENCE_LEVEL = 0.95
+N_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+FIGURES_DIR = "figures"
+REPORT_FILE = "report.md"
+SUMMARY_FILE = "summary.csv"
+FIGURE_FILES = {
+    "curves": "fig4_learning_curves.png",
+    "std": "fig6_policy_std.png",
+    "q": "fig7_q_values.png",
+}
+
+
+def heatmap_file(env_id: str) -> str:
+    """
+    :param env_id: an environment id
+    :return: the file name of its Fig. 5 heatmap
+    """
+    return f"fig5_action_diffs_{env_id}.png"
+
+
+def bootstrap_ci(values: Sequence[float]) -> tuple[float, float]:
+    """
+    95% percentile-bootstrap confidence interval of the mean.
+
+    :param values: one value per seed
+    :return: ``(low, high)``; ``(x, x)`` when all values are equal, NaNs with fewer than 2 values
+    """
+    x = np.asarray(values, dtype=np.float64)
+    if len(x) < 2:
+        return math.nan, math.nan
+    if np.ptp(x) == 0:
+        return float(x[0]), float(x[0])
+    result = stats.bootstrap(
+        (x,),
+        np.mean,
+        confidence_level=CONFIDENCE_LEVEL,
+        n_resamples=N_RESAMPLES,
+        method="percentile",
+        rng=np.random.default_rng(BOOTSTRAP_SEED),
+    )
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def iqm(values: Sequence[float]) -> float:
+    """
+    Interquartile mean (mean of the middle 50%), NaN below ``IQM_MIN_SEEDS`` values.
+
+    :param values: one value per seed
+    :return: the IQM
+    """
+    x = np.asarray(values, dtype=np.float64)
+    return float(stats.trim_mean(x, 0.25)) if len(x) >= IQM_MIN_SEEDS else math.nan
+
+
+def _nanmean(values: Sequence[float]) -> float:
+    x = np.asarray(values, dtype=np.float64)
+    return float(np.nanmean(x)) if np.any(~np.isnan(x)) else math.nan
+
+
+def load_runs(results_dir: str | os.PathLike) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """
+    Read every run of a results folder.
+
+    :param results_dir: the folder ``sb3-meso compare`` wrote
+    :return: the finished runs (their ``run.json`` plus ``evaluations`` as a DataFrame and ``action_diffs`` when
+        present, and ``path``), and the failed runs (their ``run.json``)
+    """
+    finished, failed = [], []
+    for run_file in sorted(Path(results_dir).glob(f"*/*/seed_*/{RUN_FILE}")):
+        info = json.loads(run_file.read_text())
+        info["path"] = run_file.parent
+        if info.get("status") != "ok":
+            failed.append(info)
+            continue
+        info["evaluations"] = pd.read_csv(run_file.parent / EVALUATIONS_FILE)
+        diffs_file = run_file.parent / ACTION_DIFFS_FILE
+        info["action_diffs"] = pd.read_csv(diffs_file) if diffs_file.is_file() else None
+        finished.append(info)
+    return finished, failed
+
+
+def _algo_order(algos: Sequence[str]) -> list[str]:
+    unique = sorted(set(algos))
+    return sorted(unique, key=lambda a: (a != "meso", a != "sac", a))
+
+
+def summarize(runs: Sequence[dict[str, Any]]) -> pd.DataFrame:
+    """
+    The report's table: one row per (env, algo).
+
+    :param runs: finished runs from :func:`load_runs`
+    :return: columns ``env, algo, n_seeds, seeds, timesteps, final_return_mean, ci_low, ci_high, iqm,
+        action_smoothness, ctrl_reward, wall_time_s``
+    """
+    rows = []
+    for env in sorted({r["env_id"] for r in runs}):
+        env_runs = [r for r in runs if r["env_id"] == env]
+        for algo in _algo_order([r["algo"] for r in env_runs]):
+            group = sorted((r for r in env_runs if r["algo"] == algo), key=lambda r: r["seed"])
+            finals = [r["evaluations"].iloc[-1] for r in group]
+            returns = [float(f["mean_return"]) for f in finals]
+            low, high = bootstrap_ci(returns)
+            rows.append(
+                {
+                    "env": env,
+                    "algo": algo,
+                    "n_seeds": len(group),
+                    "seeds": " ".join(str(r["seed"]) for r in group),
+                    "timesteps": int(max(f["timesteps"] for f in finals)),
+                    "final_return_mean": float(np.mean(returns)),
+                    "ci_low": low,
+                    "ci_high": high,
+                    "iqm": iqm(returns),
+                    "action_smoothness": _nanmean([f["action_smoothness"] for f in finals]),
+                    "ctrl_reward": _nanmean([f["ctrl_reward"] for f in finals]),
+                    "wall_time_s": float(np.mean([r["wall_time_s"] for r in group])),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def _num(value: float, fmt: str) -> str:
+    return "n/a" if value is None or math.isnan(value) else format(value, fmt)
+
+
+def _verdict(table: pd.DataFrame) -> str:
+    """One sentence comparing MeSO with SAC on one env, from the table's numbers."""
+    by_algo = {row.algo: row for row in table.itertuples()}
+    if "meso" not in by_algo or "sac" not in by_algo:
+        return ""
+    meso, sac = by_algo["meso"], by_algo["sac"]
+    overlap = not (meso.ci_low > sac.ci_high or sac.ci_low > meso.ci_high)
+    if any(math.isnan(v) for v in (meso.ci_low, sac.ci_low)):
+        verdict = "no CI (too few seeds)"
+    elif overlap:
+        verdict = "the 95% CIs overlap: no significant difference"
+    else:
+        verdict = (
+            "MeSO is better (CIs disjoint)"
+            if meso.final_return_mean > sac.final_return_mean
+            else "SAC is better (CIs disjoint)"
+        )
+    text = f"MeSO vs SAC, final return {meso.final_return_mean:.1f} vs {sac.final_return_mean:.1f}: {verdict}."
+    if not (math.isnan(meso.action_smoothness) or math.isnan(sac.action_smoothness)):
+        smoother = "smoother" if meso.action_smoothness < sac.action_smoothness else "less smooth"
+        text += (
+            f" Action smoothness {meso.action_smoothness:.4f} vs {sac.action_smoothness:.4f}: MeSO's actions are {smoother}."
+        )
+    if not (math.isnan(meso.ctrl_reward) or math.isnan(sac.ctrl_reward)):
+        cheaper = "cheaper" if meso.ctrl_reward > sac.ctrl_reward else "more expensive"
+        text += f" Control reward {meso.ctrl_reward:.2f} vs {sac.ctrl_reward:.2f}: MeSO's actions are {cheaper}."
+    return text
+
+
+def markdown_table(table: pd.DataFrame) -> str:
+    """
+    :param table: the rows of one env from :func:`summarize`
+    :return: the Markdown table
+    """
+    lines = [
+        "| algorithm | seeds | steps | final return (mean) | 95% CI | IQM | action smoothness | control reward "
+        "| wall time / run (s) |",
+        "| --- | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for row in table.itertuples():
+        ci = "n/a" if math.isnan(row.ci_low) else f"[{row.ci_low:.1f}, {row.ci_high:.1f}]"
+        lines.append(
+            f"| {row.algo} | {row.n_seeds} | {row.timesteps} | {row.final_return_mean:.1f} | {ci} | {_num(row.iqm, '.1f')} "
+            f"| {_num(row.action_smoothness, '.4f')} | {_num(row.ctrl_reward, '.2f')} | {row.wall_time_s:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def _curves(runs: Sequence[dict[str, Any]], column: str) -> dict[tuple[str, str], pd.DataFrame]:
+    """``{(env, algo): DataFrame(timesteps, mean, low, high)}`` of ``column`` over seeds, at timesteps all seeds have."""
+    result = {}
+    for env, algo in sorted({(r["env_id"], r["algo"]) for r in runs}):
+        group = [r for r in runs if r["env_id"] == env and r["algo"] == algo]
+        wide = pd.concat(
+            [r["evaluations"].set_index("timesteps")[column].rename(r["seed"]) for r in group], axis=1, join="inner"
+        )
+        wide = wide.dropna(how="all")
+        if wide.empty:
+            continue
+        rows = []
+        for t, values in wide.iterrows():
+            x = values.dropna().to_numpy()
+            low, high = bootstrap_ci(x)
+            rows.append({"timesteps": t, "mean": float(np.mean(x)), "low": low, "high": high})
+        result[(env, algo)] = pd.DataFrame(rows)
+    return result
+
+
+def _plot_over_training(runs: Sequence[dict[str, Any]], column: str, ylabel: str, title: str, path: Path) -> None:
+    envs = sorted({r["env_id"] for r in runs})
+    curves = _curves(runs, column)
+    fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(5 * max(1, len(envs)), 3.8), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=False):
+        algos = _algo_order([a for e, a in curves if e == env])
+        for algo in algos:
+            curve = curves[(env, algo)]
+            (line,) = ax.plot(curve["timesteps"], curve["mean"], label=algo)
+            if curve["low"].notna().any():
+                ax.fill_between(curve["timesteps"], curve["low"], curve["high"], color=line.get_color(), alpha=0.2)
+        if not algos:
+            ax.text(0.5, 0.5, "no data for this metric", ha="center", va="center", transform=ax.transAxes)
+        else:
+            ax.legend(fontsize="small")
+        ax.set_title(env)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
+    group = [r for r in runs if r["env_id"] == env and r["action_diffs"] is not None]
+    algos = _algo_order([r["algo"] for r in group])
+    panels = []
+    for algo in algos:
+        run = min((r for r in group if r["algo"] == algo), key=lambda r: r["seed"])
+        diffs = run["action_diffs"]
+        panels.append((algo, run, diffs[[c for c in diffs.columns if c.startswith("d_")]].to_numpy().T))
+    vmax = max((float(np.max(p)) for _, _, p in panels if p.size), default=1.0) or 1.0
+    fig, axes = plt.subplots(max(1, len(panels)), 1, figsize=(9, 1.2 + 1.4 * max(1, len(panels))), squeeze=False)
+    image = None
+    for ax, (algo, run, data) in zip(axes[:, 0], panels, strict=False):
+        if data.size:
+            image = ax.imshow(data, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0.0, vmax=vmax)
+        ax.set_ylabel(f"{algo}\naction dim")
+        ax.set_yticks(range(data.shape[0]))
+        smooth = float(data.mean()) if data.size else math.nan
+        ax.set_title(
+            f"{algo}, seed {run['seed']}, step {int(run['action_diffs']['timesteps'].iloc[0])}: mean {smooth:.4f}", fontsize=9
+        )
+    if not panels:
+        axes[0, 0].text(0.5, 0.5, "no action differences recorded", ha="center", va="center")
+    axes[-1, 0].set_xlabel("episode step t")
+    fig.suptitle(f"{env}: |a_t - a_(t-1)| in one deterministic evaluation episode")
+    fig.tight_layout()
+    if image is not None:
+        fig.colorbar(image, ax=axes[:, 0].tolist(), shrink=0.9, label="|a_t - a_(t-1)|")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(results_dir: str | os.PathLike, output_dir: str | os.PathLike | None = None) -> Path:
+    """
+    Write ``report.md``, ``summary.csv`` and the figures.
+
+    :param results_dir: the folder ``sb3-meso compare`` wrote
+    :param output_dir: where to write (default: ``results_dir``)
+    :return: the path of ``report.md``
+    """
+    results_dir = Path(results_dir)
+    output_dir = Path(output_dir) if output_dir is not None else results_dir
+    figures = output_dir / FIGURES_DIR
+    figures.mkdir(parents=True, exist_ok=True)
+    runs, failed = load_runs(results_dir)
+    if not runs:
+        raise SystemExit(f"no finished runs under {results_dir}")
+    table = summarize(runs)
+    table.to_csv(output_dir / SUMMARY_FILE, index=False)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        _plot_over_training(
+            runs,
+            "mean_return",
+            "mean eval return",
+            "Fig. 4: learning curves (mean, 95% bootstrap CI over seeds)",
+            figures / FIGURE_FILES["curves"],
+        )
+        _plot_over_training(
+            runs, "policy_std", "mean policy std", "Fig. 6: policy std over a replay batch", figures / FIGURE_FILES["std"]
+        )
+        _plot_over_training(
+            runs, "q_min_mean", "mean Qmin(s, a)", "Fig. 7: Q estimate over a replay batch", figures / FIGURE_FILES["q"]
+        )
+        for env in table["env"].unique():
+            _plot_heatmap(runs, env, figures / heatmap_file(env))
+
+    rel = os.path.relpath(figures, output_dir)
+    lines = [
+        "# sb3-meso comparison report",
+        "",
+        f"Results: `{results_dir}`: {len(runs)} finished run(s), {len(failed)} failed.",
+        "",
+        "Final return: mean over seeds of the deterministic policy's mean return at the last evaluation (after the "
+        f"whole budget); 95% CI: percentile bootstrap over seeds ({N_RESAMPLES} resamples); IQM: interquartile mean "
+        f"over seeds, shown from {IQM_MIN_SEEDS} seeds on. Action smoothness: mean |a_t - a_(t-1)| in env action "
+        "units (lower is smoother); control reward: episode sum of `reward_ctrl` (closer to 0 is cheaper; n/a when the "
+        "env does not report it); both at the last evaluation, mean over seeds.",
+        "",
+    ]
+    for env in table["env"].unique():
+        env_table = table[table["env"] == env]
+        lines += [f"## {env}", "", markdown_table(env_table), ""]
+        verdict = _verdict(env_table)
+        if verdict:
+            lines += [verdict, ""]
+        lines += [f"![{env}: consecutive action differences]({rel}/{heatmap_file(env)})", ""]
+    lines += [
+        "## Figures",
+        "",
+        f"![Fig. 4 learning curves]({rel}/{FIGURE_FILES['curves']})",
+        "",
+        f"![Fig. 6 policy std]({rel}/{FIGURE_FILES['std']})",
+        "",
+        f"![Fig. 7 Q values]({rel}/{FIGURE_FILES['q']})",
+        "",
+    ]
+    if failed:
+        lines += ["## Failed runs", ""]
+        lines += [f"- `{r['algo']}/{r['env_id']}/{r['seed']}`: {r.get('error', '?')}" for r in failed]
+        lines.append("")
+    report = output_dir / REPORT_FILE
+    report.write_text("\n".join(lines))
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    """
+    Entry point of ``sb3-meso report`` / ``python -m sb3_meso.report``.
+
+    :param argv: command-line arguments (default: ``sys.argv[1:]``)
+    """
+    parser = argparse.ArgumentParser(prog="sb3-meso report", description="Markdown report and figures of a compare grid.")
+    parser.add_argument("results_dir", help="the folder `sb3-meso compare` wrote")
+    parser.add_argument("--output-dir", default=None, help="where to write report.md and figures/ (default: RESULTS_DIR)")
+    args = parser.parse_args(argv)
+    print(f"wrote {write_report(args.results_dir, args.output_dir)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,134 @@
+"""
+RL Zoo integration: register MeSO as ``--algo meso`` in `rl_zoo3 <https://github.com/DLR-RM/rl-baselines3-zoo>`_.
+
+:func:`register_meso_in_zoo` adds ``meso`` to every table the zoo looks algorithms up in
+(``rl_zoo3.utils.ALGOS``, shared by ``train``, ``enjoy``, ``exp_manager``, ``record_video``...,
+and the hyperparameter sampler/converter tables of ``rl_zoo3.hyperparams_opt``), and registers the
+PyBullet tasks of the paper when ``pybullet-envs-gymnasium`` (extra ``sb3-meso[pybullet]``) is installed.
+``python -m sb3_meso.train`` / ``python -m sb3_meso.enjoy`` call it, then run the zoo's own scripts.
+"""
+
+import importlib
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import optuna
+
+from sb3_meso.meso import MeSO
+
+ALGO_NAME = "meso"
+PYBULLET_EXTRA = "sb3-meso[pybullet]"
+# The two Roboschool Flagrun tasks of the paper, provided today by pybullet-envs-gymnasium (spec section 5).
+PYBULLET_ENV_IDS = ("HumanoidFlagrunBulletEnv-v0", "HumanoidFlagrunHarderBulletEnv-v0")
+# Table IV of the paper: initial weight ``w`` of alpha' (``alpha_prime_weight``) per environment.
+PAPER_ALPHA_PRIME_WEIGHTS: dict[str, float] = {
+    "Humanoid-v5": 7.0,
+    "Ant-v5": 7.0,
+    "HalfCheetah-v5": 1.0,
+    "Walker2d-v5": 1.0,
+    "Hopper-v5": 1.0,
+    "Swimmer-v5": 1.0,
+    "HumanoidFlagrunBulletEnv-v0": 0.0,
+    "HumanoidFlagrunHarderBulletEnv-v0": 0.0,
+}
+# Modules of rl_zoo3 that look algorithms up in an ``ALGOS`` table, imported at registration. The other zoo scripts
+# (``enjoy``, ``record_video``, ...) import the same dict from ``rl_zoo3.utils`` (``enjoy`` needs ``requests``,
+# so it is only imported by ``sb3_meso.enjoy``).
+_ZOO_ALGOS_MODULES = ("rl_zoo3.utils", "rl_zoo3", "rl_zoo3.exp_manager", "rl_zoo3.train")
+
+
+def meso_hyperparams_path() -> Path:
+    """
+    Path of the shipped zoo hyperparameter file ``meso.yml``.
+
+    Wheels ship it as package data (``sb3_meso/hyperparams/meso.yml``); a source checkout
+    keeps it in the repository's ``hyperparams/`` folder (the same two places ``rl_zoo3`` looks for its own files).
+
+    :return: path of ``meso.yml``
+    """
+    package_dir = Path(__file__).resolve().parent
+    packaged = package_dir / "hyperparams" / "meso.yml"
+    if packaged.is_file():
+        return packaged
+    return package_dir.parent / "hyperparams" / "meso.yml"
+
+
+def default_conf_file(algo: str) -> str | None:
+    """
+    Hyperparameter file to use for ``algo`` when the user passes no ``--conf-file``.
+
+    :param algo: the zoo's ``--algo`` value
+    :return: the path of the shipped ``meso.yml`` for ``"meso"``,
+        ``None`` for every other algorithm (the zoo then uses its own ``hyperparams/<algo>.yml``)
+    """
+    return str(meso_hyperparams_path()) if algo == ALGO_NAME else None
+
+
+def sample_meso_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """
+    Sampler for MeSO hyperparameters: the zoo's SAC sampler, plus MeSO's own parameters.
+
+    :param trial: the Optuna trial
+    :param n_actions: dimension of the action space
+    :param n_envs: number of parallel environments
+    :param additional_args: extra information passed by the zoo (HER replay buffer, ...)
+    :return: keyword arguments for ``MeSO``
+    """
+    from rl_zoo3.hyperparams_opt import sample_sac_params
+
+    hyperparams = sample_sac_params(trial, n_actions, n_envs, additional_args)
+    hyperparams["beta"] = trial.suggest_float("beta", 0.0, 1.0)
+    hyperparams["alpha_prime_weight"] = trial.suggest_categorical("alpha_prime_weight", [0.0, 0.5, 1.0, 3.0, 7.0, 10.0])
+    hyperparams["n_ratio_samples"] = trial.suggest_categorical("n_ratio_samples", [2, 4, 8])
+    return hyperparams
+
+
+def _missing_pybullet(**kwargs: Any) -> gym.Env:
+    """Entry point registered for the Flagrun ids when ``pybullet-envs-gymnasium`` is not installed."""
+    raise ImportError(
+        f"This environment comes from the `pybullet-envs-gymnasium` package, which is not installed: "
+        f"install it with `pip install '{PYBULLET_EXTRA}'` (or `pip install pybullet-envs-gymnasium`)."
+    )
+
+
+def register_pybullet_envs() -> bool:
+    """
+    Register the PyBullet environments (``HumanoidFlagrunBulletEnv-v0``, ...) in Gymnasium's registry.
+
+    When ``pybullet-envs-gymnasium`` is not installed, the paper's Flagrun ids are registered with an entry point
+    that raises an ``ImportError`` naming the extra to install, so ``gym.make`` and the zoo fail with a clear message.
+
+    :return: whether ``pybullet-envs-gymnasium`` is installed
+    """
+    try:
+        import pybullet_envs_gymnasium  # noqa: F401
+    except ImportError:
+        for env_id in PYBULLET_ENV_IDS:
+            if env_id not in gym.registry:
+                gym.register(id=env_id, entry_point=_missing_pybullet)
+        return False
+    return True
+
+
+def register_meso_in_zoo() -> None:
+    """
+    Register MeSO as ``meso`` in rl_zoo3 (algorithm table, hyperparameter sampler and converter), and the PyBullet envs.
+
+    Idempotent: calling it again changes nothing.
+    """
+    from rl_zoo3 import hyperparams_opt
+
+    for module_name in _ZOO_ALGOS_MODULES:
+        importlib.import_module(module_name)
+    # The zoo modules share one ``ALGOS`` dict (imported from ``rl_zoo3.utils``): still, fill each module's table,
+    # including zoo scripts imported before this call (record_video, push_to_hub, ...).
+    for module_name, module in list(sys.modules.items()):
+        if module_name == "rl_zoo3" or module_name.startswith("rl_zoo3."):
+            algos = getattr(module, "ALGOS", None)
+            if isinstance(algos, dict):
+                algos[ALGO_NAME] = MeSO
+    hyperparams_opt.HYPERPARAMS_SAMPLER[ALGO_NAME] = sample_meso_params
+    hyperparams_opt.HYPERPARAMS_CONVERTER[ALGO_NAME] = hyperparams_opt.convert_offpolicy_params
+    register_pybullet_envs()

@@ -1,0 +1,131 @@
+"""MeSO wherever SAC works: save/load, policies, buffers, VecEnvs, callbacks, and one learning check."""
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import HerReplayBuffer
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.envs import BitFlippingEnv, FakeImageEnv, SimpleMultiObsEnv
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+
+from sb3_meso import MeSO
+
+SMALL = dict(learning_starts=50, batch_size=32, policy_kwargs=dict(net_arch=[16, 16]), seed=0)
+
+
+def scaled(progress_remaining: float) -> float:
+    return 0.5 * progress_remaining
+
+
+@pytest.mark.parametrize("use_sde", [False, True])
+def test_save_load_round_trip(tmp_path, use_sde):
+    model = MeSO(
+        "MlpPolicy",
+        "Pendulum-v1",
+        beta=0.4,
+        alpha_prime_weight=7.0,
+        alpha_prime_schedule=scaled,
+        ratio_clip=(0.7, 1.5),
+        n_ratio_samples=3,
+        use_sde=use_sde,
+        **SMALL,
+    )
+    model.learn(200)
+    obs = np.stack([model.observation_space.sample() for _ in range(20)])
+    actions_before, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "meso")
+    model.save_replay_buffer(tmp_path / "buffer")
+
+    loaded = MeSO.load(tmp_path / "meso", env=make_vec_env("Pendulum-v1", n_envs=1))
+    assert (loaded.beta, loaded.alpha_prime_weight, loaded.ratio_clip, loaded.n_ratio_samples) == (0.4, 7.0, (0.7, 1.5), 3)
+    assert loaded.alpha_prime_schedule(0.5) == 0.25
+    assert loaded.alpha_prime_factor(0.5) == pytest.approx(7.0 * 0.25)
+    actions_after, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(actions_before, actions_after)
+    for key, tensor in model.policy.state_dict().items():
+        assert th.equal(tensor, loaded.policy.state_dict()[key]), key
+
+    loaded.load_replay_buffer(tmp_path / "buffer")
+    assert loaded.replay_buffer.size() == model.replay_buffer.size() == 200
+    np.testing.assert_array_equal(loaded.replay_buffer.observations, model.replay_buffer.observations)
+
+    n_updates = loaded._n_updates
+    loaded.learn(100, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 300
+    assert loaded._n_updates == n_updates + 100
+
+
+def test_multi_input_policy():
+    MeSO("MultiInputPolicy", SimpleMultiObsEnv(random_start=False, discrete_actions=False), **SMALL).learn(120)
+
+
+def test_cnn_policy():
+    env = FakeImageEnv(screen_height=40, screen_width=40, n_channels=1, discrete=False)
+    model = MeSO("CnnPolicy", env, buffer_size=200, **{**SMALL, "policy_kwargs": dict(net_arch=[16])})
+    model.learn(80)
+
+
+def test_vec_env_two_envs():
+    model = MeSO("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), **SMALL)
+    model.learn(200)
+    assert model.num_timesteps == 200
+
+
+def test_her_replay_buffer():
+    env = BitFlippingEnv(n_bits=4, continuous=True, max_steps=8)
+    model = MeSO(
+        "MultiInputPolicy",
+        env,
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs=dict(n_sampled_goal=2, goal_selection_strategy="future"),
+        **SMALL,
+    )
+    model.learn(150)
+    assert model._n_updates > 0
+
+
+def test_n_step_replay():
+    model = MeSO("MlpPolicy", "Pendulum-v1", n_steps=3, **SMALL)
+    model.learn(150)
+    assert model.replay_buffer.__class__.__name__ == "NStepReplayBuffer"
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(gradient_steps=-1, train_freq=4), dict(train_freq=(1, "episode")), dict(ent_coef=0.1), dict(ent_coef="auto_0.1")],
+)
+def test_training_schedules(kwargs):
+    model = MeSO("MlpPolicy", "Pendulum-v1", **{**SMALL, **kwargs})
+    model.learn(450)
+    assert model._n_updates > 0
+
+
+def test_callbacks_progress_bar_and_loggers(tmp_path):
+    eval_env = make_vec_env("Pendulum-v1", n_envs=1, seed=1)
+    callbacks = [
+        EvalCallback(eval_env, eval_freq=100, n_eval_episodes=1, log_path=str(tmp_path / "eval")),
+        CheckpointCallback(save_freq=100, save_path=str(tmp_path / "ckpt"), name_prefix="meso"),
+    ]
+    model = MeSO("MlpPolicy", "Pendulum-v1", **SMALL)
+    model.set_logger(configure(str(tmp_path / "log"), ["csv", "tensorboard"]))
+    model.learn(220, callback=callbacks, progress_bar=True, log_interval=1)
+    assert (tmp_path / "eval" / "evaluations.npz").exists()
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["meso_100_steps.zip", "meso_200_steps.zip"]
+    header = (tmp_path / "log" / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in ("alpha_prime", "ratio_mean", "ratio_clip_fraction", "q_mean", "policy_std", "ent_coef", "actor_loss"):
+        assert f"train/{key}" in header
+    assert list((tmp_path / "log").glob("events.out.tfevents*"))
+
+
+def test_learns_pendulum():
+    """One seeded learning check: MeSO takes Pendulum-v1 from a random policy's return to a swing-up."""
+    model = MeSO("MlpPolicy", "Pendulum-v1", learning_rate=1e-3, learning_starts=500, seed=0)
+    eval_env = make_vec_env("Pendulum-v1", n_envs=1, seed=123)
+    before, _ = evaluate_policy(model, eval_env, n_eval_episodes=5, deterministic=True)
+    th.set_num_threads(1)
+    model.learn(4000)
+    after, _ = evaluate_policy(model, eval_env, n_eval_episodes=5, deterministic=True)
+    assert before < -900
+    assert after > -400, f"return after 4000 steps: {after:.0f} (before: {before:.0f})"

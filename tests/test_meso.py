@@ -1,0 +1,374 @@
+"""Core MeSO behaviour: SAC equivalence, losses against a hand computation, the ratio, alpha', bad input."""
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+from sb3_meso import MeSO
+
+# The SB3-layout critic: MeSO reproduces SAC bit for bit on it.
+SAC_EQUIVALENT = dict(beta=0.0, alpha_prime_weight=1.0, alpha_prime_schedule="constant")
+SB3_LAYOUT = dict(ensemble_critic=False)
+
+
+class RecordingLogger(Logger):
+    """Keeps every value recorded under ``train/``, one entry per train() call."""
+
+    def __init__(self) -> None:
+        super().__init__(folder=None, output_formats=[])
+        self.history: dict[str, list[float]] = {}
+
+    def record(self, key, value, exclude=None) -> None:
+        if key.startswith("train/"):
+            self.history.setdefault(key[len("train/") :], []).append(value)
+        super().record(key, value, exclude)
+
+
+def assert_same_parameters(model_a, model_b) -> None:
+    params_a, params_b = model_a.get_parameters(), model_b.get_parameters()
+    assert params_a.keys() == params_b.keys()
+    for name in params_a:
+        for key, tensor in params_a[name].items():
+            other = params_b[name][key]
+            if isinstance(tensor, th.Tensor):
+                assert th.equal(tensor, other), f"{name}.{key} differs"
+
+
+@pytest.mark.parametrize("use_sde", [False, True])
+def test_sac_equivalence_bitwise(use_sde):
+    kwargs = dict(learning_starts=100, batch_size=64, use_sde=use_sde, seed=3)
+    sac = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[32, 32]), **kwargs).learn(400)
+    meso_kwargs = dict(policy_kwargs=dict(net_arch=[32, 32], **SB3_LAYOUT), **kwargs)
+    meso = MeSO("MlpPolicy", "Pendulum-v1", **SAC_EQUIVALENT, **meso_kwargs).learn(400)
+    assert meso._n_updates == sac._n_updates == 300
+    assert_same_parameters(meso, sac)
+    assert th.equal(meso.log_ent_coef, sac.log_ent_coef)
+    # A MeSO setting must actually change the update, or the equality above proves nothing.
+    other = MeSO("MlpPolicy", "Pendulum-v1", beta=0.7, alpha_prime_weight=1.0, alpha_prime_schedule="constant", **meso_kwargs)
+    other.learn(400)
+    actor_other, actor_sac = other.get_parameters()["policy"], sac.get_parameters()["policy"]
+    assert any(not th.equal(actor_other[key], actor_sac[key]) for key in actor_sac if key.startswith("actor."))
+
+
+# --- hand computation -----------------------------------------------------------------------------------
+
+
+def mlp_forward(x: th.Tensor, weights: list[tuple[th.Tensor, th.Tensor]]) -> th.Tensor:
+    """Linear layers with ReLU between them (SB3's create_mlp), written out."""
+    for i, (weight, bias) in enumerate(weights):
+        x = x @ weight.T + bias
+        if i < len(weights) - 1:
+            x = th.relu(x)
+    return x
+
+
+def linear_layers(state_dict: dict[str, th.Tensor], prefix: str) -> list[tuple[th.Tensor, th.Tensor]]:
+    names = sorted({k[len(prefix) :].split(".")[0] for k in state_dict if k.startswith(prefix)}, key=int)
+    return [(state_dict[f"{prefix}{n}.weight"], state_dict[f"{prefix}{n}.bias"]) for n in names]
+
+
+def critic_layers(state_dict: dict[str, th.Tensor], critic: int) -> list[tuple[th.Tensor, th.Tensor]]:
+    """Critic ``critic``'s (weight, bias) pairs in nn.Linear convention, from either critic layout."""
+    if any(k.startswith("qf0.") for k in state_dict):
+        return linear_layers(state_dict, f"qf{critic}.")
+    names = sorted({k.split(".")[1] for k in state_dict if k.startswith("q_networks.")}, key=int)
+    return [(state_dict[f"q_networks.{n}.weight"][critic].T, state_dict[f"q_networks.{n}.bias"][critic, 0]) for n in names]
+
+
+def gaussian_log_density(x: th.Tensor, mean: th.Tensor, std: th.Tensor) -> th.Tensor:
+    return (-0.5 * ((x - mean) / std) ** 2 - th.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def squashed_log_prob(gaussian_actions, mean, std):
+    return gaussian_log_density(gaussian_actions, mean, std) - th.log(1 - th.tanh(gaussian_actions) ** 2 + 1e-6).sum(-1)
+
+
+class Recorder:
+    """Wraps the model's sampling so the test can replay the exact random draws in its own computation."""
+
+    def __init__(self, model, monkeypatch):
+        self.calls: list[th.Tensor] = []
+        self.extra: list[th.Tensor] = []
+        actor = model.actor
+        original = actor.action_log_prob
+
+        def action_log_prob(obs):
+            out = original(obs)
+            self.calls.append(actor.action_dist.gaussian_actions.detach().clone())
+            return out
+
+        monkeypatch.setattr(actor, "action_log_prob", action_log_prob)
+        original_sample = th.distributions.Normal.sample
+
+        def sample(dist, sample_shape=()):
+            out = original_sample(dist, sample_shape)
+            self.extra.append(out.clone())
+            return out
+
+        monkeypatch.setattr(th.distributions.Normal, "sample", sample)
+
+
+def make_fixed_batch(obs_dim: int, action_dim: int, batch: int) -> ReplayBufferSamples:
+    gen = th.Generator().manual_seed(7)
+    return ReplayBufferSamples(
+        observations=th.randn(batch, obs_dim, generator=gen),
+        actions=th.rand(batch, action_dim, generator=gen) * 2 - 1,
+        next_observations=th.randn(batch, obs_dim, generator=gen),
+        dones=(th.rand(batch, 1, generator=gen) < 0.25).float(),
+        rewards=th.randn(batch, 1, generator=gen),
+    )
+
+
+@pytest.mark.parametrize("ensemble_critic", [True, False])
+@pytest.mark.parametrize("n_ratio_samples", [2, 4])
+def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, ensemble_critic):
+    beta, weight, alpha, gamma, lr = 0.7, 3.0, 0.3, 0.97, 1e-3
+    model = MeSO(
+        "MlpPolicy",
+        "Pendulum-v1",
+        beta=beta,
+        alpha_prime_weight=weight,
+        alpha_prime_schedule="linear",
+        n_ratio_samples=n_ratio_samples,
+        ent_coef=alpha,
+        gamma=gamma,
+        learning_rate=lr,
+        ratio_clip=(0.9, 1.1),
+        policy_kwargs=dict(net_arch=[8, 8], ensemble_critic=ensemble_critic),
+        seed=0,
+    )
+    logger = RecordingLogger()
+    model.set_logger(logger)
+    model._current_progress_remaining = 0.4
+    batch = make_fixed_batch(3, 1, 16)
+    monkeypatch.setattr(model.replay_buffer, "sample", lambda *args, **kwargs: batch)
+    recorder = Recorder(model, monkeypatch)
+
+    actor_before = {k: v.clone() for k, v in model.actor.state_dict().items()}
+    critic_before = {k: v.clone() for k, v in model.critic.state_dict().items()}
+    target_before = {k: v.clone() for k, v in model.critic_target.state_dict().items()}
+    model.train(gradient_steps=1, batch_size=16)
+    critic_after = {k: v.clone() for k, v in model.critic.state_dict().items()}
+
+    def actor_params(state, obs):
+        latent = th.relu(mlp_forward(obs, linear_layers(state, "latent_pi.")))
+        mean = latent @ state["mu.weight"].T + state["mu.bias"]
+        log_std = (latent @ state["log_std.weight"].T + state["log_std.bias"]).clamp(-20, 2)
+        return mean, log_std.exp()
+
+    def q_min(state, obs, actions):
+        q_in = th.cat([obs, actions], dim=-1)
+        return th.min(mlp_forward(q_in, critic_layers(state, 0)), mlp_forward(q_in, critic_layers(state, 1)))
+
+    # Critic target, Eq. (17), with alpha' = alpha * w * p
+    alpha_prime = alpha * weight * 0.4
+    g_next = recorder.calls[1]
+    next_mean, next_std = actor_params(actor_before, batch.next_observations)
+    next_log_prob = squashed_log_prob(g_next, next_mean, next_std).reshape(-1, 1)
+    next_q = q_min(target_before, batch.next_observations, th.tanh(g_next))
+    y = batch.rewards + (1 - batch.dones) * gamma * (next_q - alpha_prime * next_log_prob)
+    q_buffer = th.cat([batch.observations, batch.actions], dim=1)
+    critic_loss = 0.5 * sum(((mlp_forward(q_buffer, critic_layers(critic_before, j)) - y) ** 2).mean() for j in (0, 1))
+
+    # Ratio, Eq. (15) with the self-normalised log Z estimate, from the critic after its update
+    g1 = recorder.calls[0]
+    mean, std = actor_params(actor_before, batch.observations)
+    samples = th.cat([g1.unsqueeze(0), recorder.extra[0]], dim=0)  # (K, B, A)
+    assert samples.shape == (n_ratio_samples, 16, 1)
+    log_pis = squashed_log_prob(samples, mean, std)  # (K, B)
+    qs = th.stack([q_min(critic_after, batch.observations, th.tanh(s)).squeeze(-1) for s in samples])
+    logits = qs / alpha - log_pis
+    log_z_hat = th.log(th.exp(logits - logits.max(0).values).mean(0)) + logits.max(0).values
+    raw_ratio = th.exp(logits[0] - log_z_hat)
+    ratio = raw_ratio.clamp(0.9, 1.1)
+    actor_loss = (alpha * log_pis[0] - qs[0] - beta * alpha * ratio * log_pis[0]).mean()
+
+    history = logger.history
+    assert history["alpha_prime"][0] == pytest.approx(alpha_prime, rel=1e-6)
+    assert history["critic_loss"][0] == pytest.approx(critic_loss.item(), rel=1e-5)
+    assert history["ratio_mean"][0] == pytest.approx(ratio.mean().item(), rel=1e-5)
+    assert history["ratio_clip_fraction"][0] == pytest.approx(((raw_ratio < 0.9) | (raw_ratio > 1.1)).float().mean().item())
+    assert history["actor_loss"][0] == pytest.approx(actor_loss.item(), rel=1e-5, abs=1e-6)
+    assert history["q_mean"][0] == pytest.approx(qs[0].mean().item(), rel=1e-5)
+    assert history["policy_std"][0] == pytest.approx(std.mean().item(), rel=1e-5)
+
+    # The actor's gradient: full reparameterised gradient of log pi and Qmin, ratio detached (Eq. 16).
+    leaves = {k: v.clone().requires_grad_(True) for k, v in actor_before.items()}
+    mean_g, std_g = actor_params(leaves, batch.observations)
+    noise = ((g1 - mean) / std).detach()
+    g1_g = mean_g + std_g * noise
+    log_pi_g = squashed_log_prob(g1_g, mean_g, std_g)
+    q_g = q_min(critic_after, batch.observations, th.tanh(g1_g)).squeeze(-1)
+    hand_loss = (alpha * (1 - beta * ratio.detach()) * log_pi_g - q_g).mean()
+    hand_loss.backward()
+    for name, param in model.actor.named_parameters():
+        assert th.allclose(param.grad, leaves[name].grad, rtol=1e-4, atol=1e-6), name
+    # The critic took no gradient from the actor loss: its grads are the critic loss's alone.
+    critic_leaves = {k: v.clone().requires_grad_(True) for k, v in critic_before.items()}
+    hand_critic_loss = 0.5 * sum(((mlp_forward(q_buffer, critic_layers(critic_leaves, j)) - y) ** 2).mean() for j in (0, 1))
+    hand_critic_loss.backward()
+    for name, param in model.critic.named_parameters():
+        assert th.allclose(param.grad, critic_leaves[name].grad, rtol=1e-4, atol=1e-6), name
+
+
+def test_ratio_within_clip_bounds_and_self_normalised():
+    model = MeSO("MlpPolicy", "Pendulum-v1", ratio_clip=(0.5, 3.0), n_ratio_samples=5, policy_kwargs=dict(net_arch=[8]))
+    gen = th.Generator().manual_seed(0)
+    log_probs = th.randn(5, 1000, generator=gen)
+    q_values = th.randn(5, 1000, generator=gen)
+    ratio, clip_fraction = model._importance_ratio(log_probs, q_values, th.tensor(1.0))
+    extreme, _ = model._importance_ratio(log_probs * 100, q_values * 1e4, th.tensor(1e-3))
+    assert th.all(extreme >= 0.5) and th.all(extreme <= 3.0) and th.isfinite(extreme).all()
+    assert ratio.shape == (1000, 1)
+    assert th.all(ratio >= 0.5) and th.all(ratio <= 3.0)
+    assert 0 < clip_fraction.item() < 1
+    # Equal logits for all K samples: w = 1 exactly (the log Z estimate is exact).
+    ratio, clip_fraction = model._importance_ratio(th.zeros(5, 3), th.ones(5, 3), th.tensor(0.5))
+    assert th.allclose(ratio, th.ones(3, 1)) and clip_fraction.item() == 0
+    # Hand value: K=5, l = (0, log 2, 0, 0, 0) -> w = 1 / mean(1, 2, 1, 1, 1) = 5/6, inside (0.5, 3).
+    logits = th.tensor([[0.0], [math.log(2)], [0.0], [0.0], [0.0]])
+    # log pi is -logits here, so l_k = logits: w = exp(0) / (6/5) = 5/6
+    ratio, _ = model._importance_ratio(-logits, th.zeros(5, 1), th.tensor(1.0))
+    assert ratio.item() == pytest.approx(5 / 6, rel=1e-6)
+
+
+def test_ratio_bounds_during_training():
+    model = MeSO("MlpPolicy", "Pendulum-v1", learning_starts=50, batch_size=32, policy_kwargs=dict(net_arch=[16]), seed=1)
+    logger = RecordingLogger()
+    model.set_logger(logger)
+    model.learn(300)
+    ratios = logger.history["ratio_mean"]
+    assert len(ratios) == 250
+    assert all(0.8 <= r <= 1.2 for r in ratios)
+    assert all(0 <= f <= 1 for f in logger.history["ratio_clip_fraction"])
+
+
+def track_progress(model, monkeypatch) -> list[float]:
+    progress: list[float] = []
+    original = model.train
+
+    def train(gradient_steps, batch_size=64):
+        progress.append(model._current_progress_remaining)
+        original(gradient_steps, batch_size)
+
+    monkeypatch.setattr(model, "train", train)
+    return progress
+
+
+@pytest.mark.parametrize(
+    "schedule, ent_coef",
+    [("linear", "auto"), ("constant", "auto"), ("linear", 0.2), (lambda p: p**2, "auto")],
+)
+def test_alpha_prime_follows_schedule(monkeypatch, schedule, ent_coef):
+    weight = 2.5
+    model = MeSO(
+        "MlpPolicy",
+        "Pendulum-v1",
+        alpha_prime_weight=weight,
+        alpha_prime_schedule=schedule,
+        ent_coef=ent_coef,
+        learning_starts=50,
+        batch_size=32,
+        policy_kwargs=dict(net_arch=[16]),
+        seed=0,
+    )
+    logger = RecordingLogger()
+    model.set_logger(logger)
+    progress = track_progress(model, monkeypatch)
+    model.learn(250)
+    alpha, alpha_prime = logger.history["ent_coef"], logger.history["alpha_prime"]
+    assert len(alpha_prime) == len(progress) == 200
+    multiplier = {"linear": lambda p: p, "constant": lambda p: 1.0}.get(schedule, schedule)
+    for p, a, a_prime in zip(progress, alpha, alpha_prime, strict=True):
+        assert a_prime == pytest.approx(a * weight * multiplier(p), rel=1e-5, abs=1e-12)
+    if ent_coef == 0.2:
+        assert all(a == pytest.approx(0.2) for a in alpha)
+    if schedule == "linear":
+        assert progress[-1] == pytest.approx(0.0, abs=1e-9)
+        assert alpha_prime[-1] < 1e-6
+        assert progress[0] == pytest.approx(1 - 51 / 250) and alpha_prime[0] > 0.5 * weight * alpha[0]
+
+
+def test_alpha_prime_factor_method():
+    model = MeSO("MlpPolicy", "Pendulum-v1", alpha_prime_weight=7.0, policy_kwargs=dict(net_arch=[8]))
+    assert model.alpha_prime_factor(1.0) == 7.0
+    assert model.alpha_prime_factor(0.25) == pytest.approx(1.75)
+    assert model.alpha_prime_factor(0.0) == 0.0
+
+
+# --- bad input --------------------------------------------------------------------------------------------
+
+
+class ExplodingEnv(gym.Env):
+    """Fails if anything touches it: bad hyperparameters must be caught first."""
+
+    def __init__(self):
+        raise AssertionError("the environment was built before the hyperparameters were checked")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(beta=-0.1), "`beta` must be a finite float >= 0"),
+        (dict(beta=float("nan")), "`beta`"),
+        (dict(beta="0.7"), "`beta`"),
+        (dict(alpha_prime_weight=-1), "`alpha_prime_weight` must be a finite float >= 0"),
+        (dict(alpha_prime_weight=float("inf")), "`alpha_prime_weight`"),
+        (dict(alpha_prime_schedule="cosine"), "`alpha_prime_schedule` must be one of ('linear', 'constant')"),
+        (dict(alpha_prime_schedule=None), "`alpha_prime_schedule`"),
+        (dict(ratio_clip=(1.1, 1.2)), "`ratio_clip` must be a pair (lo, hi) of floats with 0 < lo <= 1 <= hi"),
+        (dict(ratio_clip=(0.0, 1.2)), "0 < lo <= 1 <= hi"),
+        (dict(ratio_clip=(0.8, 0.9)), "0 < lo <= 1 <= hi"),
+        (dict(ratio_clip=0.2), "`ratio_clip`"),
+        (dict(ratio_clip=(0.8, 1.0, 1.2)), "`ratio_clip`"),
+        (dict(n_ratio_samples=0), "`n_ratio_samples` must be an int >= 1"),
+        (dict(n_ratio_samples=2.0), "`n_ratio_samples` must be an int >= 1"),
+        (dict(n_ratio_samples=True), "`n_ratio_samples`"),
+    ],
+)
+def test_bad_input_raises_before_env_is_built(kwargs, message):
+    with pytest.raises(ValueError) as error:
+        MeSO("MlpPolicy", ExplodingEnv, **kwargs)
+    assert message in str(error.value)
+
+
+def test_valid_edge_values_accepted():
+    model = MeSO("MlpPolicy", "Pendulum-v1", beta=0, alpha_prime_weight=0, ratio_clip=[1, 1], n_ratio_samples=np.int64(3))
+    assert model.ratio_clip == (1.0, 1.0) and model.n_ratio_samples == 3 and model.beta == 0.0
+
+
+def test_discrete_action_space_gets_sb3_error():
+    with pytest.raises(AssertionError, match="only supports"):
+        MeSO("MlpPolicy", "CartPole-v1")
+
+
+def test_single_ratio_sample_warns_once_and_ratio_is_one():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model = MeSO("MlpPolicy", "Pendulum-v1", n_ratio_samples=1, learning_starts=20, batch_size=16, seed=0)
+        logger = RecordingLogger()
+        model.set_logger(logger)
+        model.learn(60)
+    messages = [str(w.message) for w in caught if "n_ratio_samples=1" in str(w.message)]
+    assert len(messages) == 1 and "always 1" in messages[0]
+    assert set(logger.history["ratio_mean"]) == {1.0}
+    assert set(logger.history["ratio_clip_fraction"]) == {0.0}
+
+
+def test_replay_buffer_type_is_inherited():
+    model = MeSO("MlpPolicy", "Pendulum-v1", buffer_size=100)
+    assert isinstance(model.replay_buffer, ReplayBuffer)
+
+
+def test_single_ratio_sample_with_beta_zero_does_not_warn():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        MeSO("MlpPolicy", "Pendulum-v1", beta=0.0, n_ratio_samples=1)
