@@ -87,6 +87,7 @@ def test_default_is_fast_path_with_fused_adam():
     sb3_layout = MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(ensemble_critic=False))
     assert isinstance(sb3_layout.critic, ContinuousCritic)
     assert not sb3_layout.critic.optimizer.defaults.get("fused")
+    assert sb3_layout.critic.optimizer.defaults["foreach"] is True
 
 
 def test_ensemble_init_matches_linear_statistics():

@@ -125,7 +125,8 @@ class MeSOPolicy(SACPolicy):
 
     :param ensemble_critic: hold the critics as one ``EnsembleContinuousCritic`` (default) or build SB3's
         ``ContinuousCritic`` (the layout on which MeSO with ``beta=0`` equals SB3 SAC bit for bit).
-        With the ensemble, Adam defaults to its fused implementation (``optimizer_kwargs={"fused": True}``).
+        Unless ``optimizer_kwargs`` is given, Adam runs fused with the ensemble and multi-tensor (``foreach``)
+        with SB3's layout.
     """
 
     def __init__(
@@ -139,8 +140,10 @@ class MeSOPolicy(SACPolicy):
         **kwargs: Any,
     ):
         self.ensemble_critic = ensemble_critic
-        if ensemble_critic and optimizer_kwargs is None:
-            optimizer_kwargs = {"fused": True}
+        if optimizer_kwargs is None:
+            # Both give Adam's update; the multi-tensor (foreach) kernel is bit-identical to SB3's default
+            # single-tensor loop (tests/test_meso.py::test_sac_equivalence_bitwise), the fused one is not.
+            optimizer_kwargs = {"fused": True} if ensemble_critic else {"foreach": True}
         super().__init__(observation_space, action_space, lr_schedule, *args, optimizer_kwargs=optimizer_kwargs, **kwargs)
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContinuousCritic:
