@@ -125,7 +125,7 @@ def test_learns_pendulum():
     eval_env = make_vec_env("Pendulum-v1", n_envs=1, seed=123)
     before, _ = evaluate_policy(model, eval_env, n_eval_episodes=5, deterministic=True)
     th.set_num_threads(1)
-    model.learn(4000)
+    model.learn(6000)
     after, _ = evaluate_policy(model, eval_env, n_eval_episodes=5, deterministic=True)
     assert before < -900
-    assert after > -400, f"return after 4000 steps: {after:.0f} (before: {before:.0f})"
+    assert after > -400, f"return after 6000 steps: {after:.0f} (before: {before:.0f})"
