@@ -109,6 +109,20 @@ def benchmark(
     return {name: statistics.median(times) for name, times in rounds.items()}
 
 
+def profile(env_id: str, batch_size: int, n_steps: int, n_warmup: int, row_limit: int = 20) -> None:
+    """Print where one variant's gradient step spends its time (torch profiler, operators by self CPU time)."""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    for name in ("SB3 SAC", "MeSO (fast path)"):
+        model = prepare(name, env_id, batch_size)
+        time_steps(model, n_warmup)
+        with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+            time_steps(model, n_steps)
+        print(f"\n== {name}: {env_id}, batch {batch_size}, {n_steps} steps ==")
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=row_limit))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["HalfCheetah-v5"], help="env ids whose space sizes are used")
@@ -123,6 +137,7 @@ def main(argv: list[str] | None = None) -> None:
         default="wall",
         help="wall: elapsed time (the figure to report); cpu: this thread's CPU time (steadier on a loaded machine)",
     )
+    parser.add_argument("--profile", action="store_true", help="also print a torch-profiler table per variant")
     args = parser.parse_args(argv)
 
     th.set_num_threads(args.threads)
@@ -143,6 +158,8 @@ def main(argv: list[str] | None = None) -> None:
             baseline = times["SB3 SAC"]
             for name, ms in times.items():
                 print(f"{env_id:<16} {batch_size:>5}  {name:<24} {ms:>8.2f}  {ms / baseline:>9.3f}")
+            if args.profile:
+                profile(env_id, batch_size, args.steps, args.warmup)
 
 
 if __name__ == "__main__":

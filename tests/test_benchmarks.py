@@ -24,6 +24,13 @@ def test_step_time_smoke(monkeypatch, capsys):
     assert "torch thread" in out
 
 
+def test_step_time_profile(monkeypatch, capsys):
+    argv = ["--steps", "1", "--rounds", "1", "--warmup", "1", "--batch-sizes", "16", "--profile"]
+    run_script("step_time.py", argv, monkeypatch)
+    out = capsys.readouterr().out
+    assert "== MeSO (fast path)" in out and "Self CPU" in out
+
+
 @pytest.mark.parametrize("clock", ["wall", "cpu"])
 def test_step_time_clocks(monkeypatch, capsys, clock):
     argv = ["--steps", "1", "--rounds", "1", "--warmup", "1", "--batch-sizes", "16", "--clock", clock]
