@@ -6,7 +6,7 @@ Same flags as ``python -m rl_zoo3.enjoy``: this registers ``meso`` in the zoo, t
 
 import sys
 
-from sb3_meso.zoo import register_meso_in_zoo
+from sb3_meso.zoo import register_meso_in_zoo, run_zoo_command
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -19,12 +19,7 @@ def main(argv: list[str] | None = None) -> None:
     register_meso_in_zoo()
     from rl_zoo3.enjoy import enjoy
 
-    saved_argv = sys.argv
-    sys.argv = ["sb3_meso.enjoy", *argv]
-    try:
-        enjoy()
-    finally:
-        sys.argv = saved_argv
+    run_zoo_command(enjoy, "sb3_meso.enjoy", argv)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ every other algorithm reads the zoo's own ``hyperparams/<algo>.yml``.
 import argparse
 import sys
 
-from sb3_meso.zoo import default_conf_file, register_meso_in_zoo
+from sb3_meso.zoo import default_conf_file, register_meso_in_zoo, run_zoo_command
 
 
 def _algo_from_argv(argv: list[str]) -> str:
@@ -39,12 +39,7 @@ def main(argv: list[str] | None = None) -> None:
     if conf_file is not None:
         # Put first: a --conf-file given by the user comes later on the command line and wins (argparse keeps the last).
         argv = ["--conf-file", conf_file, *argv]
-    saved_argv = sys.argv
-    sys.argv = ["sb3_meso.train", *argv]
-    try:
-        train()
-    finally:
-        sys.argv = saved_argv
+    run_zoo_command(train, "sb3_meso.train", argv)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ PyBullet tasks of the paper when ``pybullet-envs-gymnasium`` (extra ``sb3-meso[p
 
 import importlib
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -132,3 +133,19 @@ def register_meso_in_zoo() -> None:
     hyperparams_opt.HYPERPARAMS_SAMPLER[ALGO_NAME] = sample_meso_params
     hyperparams_opt.HYPERPARAMS_CONVERTER[ALGO_NAME] = hyperparams_opt.convert_offpolicy_params
     register_pybullet_envs()
+
+
+def run_zoo_command(command: Callable[[], None], prog: str, argv: list[str]) -> None:
+    """
+    Run a zoo command that parses ``sys.argv`` (``rl_zoo3.train.train``, ``rl_zoo3.enjoy.enjoy``) on ``argv``.
+
+    :param command: the zoo's function
+    :param prog: program name shown in its messages
+    :param argv: command line arguments, without the program name
+    """
+    saved_argv = sys.argv
+    sys.argv = [prog, *argv]
+    try:
+        command()
+    finally:
+        sys.argv = saved_argv
