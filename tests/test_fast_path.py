@@ -47,7 +47,16 @@ def fixed_batch(batch_size=32):
     )
 
 
-@pytest.mark.parametrize("kwargs", [dict(), dict(use_sde=True), dict(beta=0.0, n_ratio_samples=1), dict(n_ratio_samples=4)])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(),
+        dict(use_sde=True),
+        dict(beta=0.0, n_ratio_samples=1),
+        dict(n_ratio_samples=4),
+        dict(policy_kwargs=dict(share_features_extractor=True)),
+    ],
+)
 def test_fast_path_computes_the_same_update(monkeypatch, kwargs):
     sb3_layout, fast = make_pair(**kwargs)
     assert isinstance(sb3_layout.critic, ContinuousCritic) and isinstance(fast.critic, EnsembleContinuousCritic)

@@ -70,7 +70,7 @@ def _repeat_obs(obs: PyTorchObs, n_repeats: int) -> PyTorchObs:
     return obs.repeat(n_repeats, *([1] * (obs.ndim - 1)))
 
 
-def _q_values(critic: ContinuousCritic, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+def _q_values(critic: ContinuousCritic | EnsembleContinuousCritic, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
     """The critics' Q-values as one ``(batch, n_critics)`` tensor, for either critic layout."""
     if isinstance(critic, EnsembleContinuousCritic):
         return critic.q_values(obs, actions)
