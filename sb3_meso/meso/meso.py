@@ -1,5 +1,6 @@
 import math
 import warnings
+from collections import defaultdict
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -298,12 +299,7 @@ class MeSO(SAC):
         n_ratio_samples = self.n_ratio_samples if self.beta > 0 else 1
         actor_params = list(self.actor.parameters())
         # Logged values stay tensors until the end of the call: one host sync per train(), not per step.
-        stats: dict[str, list[th.Tensor]] = {key: [] for key in ("ent_coef", "alpha_prime", "actor_loss", "critic_loss")}
-        stats.update({key: [] for key in ("q_mean", "policy_std")})
-        if self.ent_coef_optimizer is not None:
-            stats["ent_coef_loss"] = []
-        if self.beta > 0:
-            stats.update(ratio_mean=[], ratio_clip_fraction=[])
+        stats: defaultdict[str, list[th.Tensor]] = defaultdict(list)
 
         for gradient_step in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
