@@ -126,7 +126,7 @@ class MeSOPolicy(SACPolicy):
     :param ensemble_critic: hold the critics as one ``EnsembleContinuousCritic`` (default) or build SB3's
         ``ContinuousCritic`` (the layout on which MeSO with ``beta=0`` equals SB3 SAC bit for bit).
         Unless ``optimizer_kwargs`` is given, Adam runs fused with the ensemble and multi-tensor (``foreach``)
-        with SB3's layout. With the ensemble, ``nn.ReLU`` activations run in place.
+        with SB3's layout. In both layouts ``nn.ReLU`` activations run in place (same numbers).
     """
 
     def __init__(
@@ -148,12 +148,11 @@ class MeSOPolicy(SACPolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
-        if self.ensemble_critic:
-            # ReLU's backward only needs its output, and no layer here needs its pre-activation for its own
-            # backward, so ReLU can overwrite it: same numbers, one activation buffer less per layer (measured ~6%).
-            for module in self.modules():
-                if type(module) is nn.ReLU:
-                    module.inplace = True
+        # ReLU's backward only needs its output, and no layer here needs its pre-activation for its own
+        # backward, so ReLU can overwrite it: bit-identical numbers, one activation buffer less per layer.
+        for module in self.modules():
+            if type(module) is nn.ReLU:
+                module.inplace = True
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContinuousCritic:
         if not self.ensemble_critic:
