@@ -77,6 +77,10 @@ class RunSpec:
         return Path(self.env_id) / self.algo / f"seed_{self.seed}"
 
 
+# The settings that make two runs of the same algo/env/seed different experiments.
+SPEC_KEYS = ("algo", "env_id", "seed", "n_timesteps", "eval_freq", "n_eval_episodes", "hyperparams")
+
+
 def run_dir(results_dir: str | os.PathLike, spec: RunSpec) -> Path:
     """
     :param results_dir: the grid's results folder
@@ -105,6 +109,22 @@ def is_finished(results_dir: str | os.PathLike, spec: RunSpec) -> bool:
     """
     info = read_run_file(run_dir(results_dir, spec))
     return info is not None and info.get("status") == "ok"
+
+
+def settings_mismatch(results_dir: str | os.PathLike, spec: RunSpec) -> dict[str, tuple[Any, Any]]:
+    """
+    Settings of a finished run that differ from ``spec`` (the grid must not mix budgets or hyperparameters).
+
+    :param results_dir: the grid's results folder
+    :param spec: the run as the grid asks for it now
+    :return: ``{setting: (recorded, asked)}``, empty when they agree or the run has not finished
+    """
+    info = read_run_file(run_dir(results_dir, spec)) or {}
+    recorded = info.get("spec")
+    if info.get("status") != "ok" or recorded is None:
+        return {}
+    asked = json.loads(json.dumps({key: getattr(spec, key) for key in SPEC_KEYS}))
+    return {key: (recorded.get(key), asked[key]) for key in SPEC_KEYS if recorded.get(key) != asked[key]}
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
@@ -200,6 +220,7 @@ def execute_run(spec: RunSpec, out_dir: str | os.PathLike) -> dict[str, Any]:
     info: dict[str, Any] = {
         **dataclasses.asdict(spec),
         "hyperparams_overrides": dict(spec.hyperparams),
+        "spec": {key: getattr(spec, key) for key in SPEC_KEYS},
         "started_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "host": socket.gethostname(),
     }

@@ -42,6 +42,7 @@ from sb3_meso._grid import (
     run_dir,
     run_local,
     run_remote,
+    settings_mismatch,
     write_files,
 )
 
@@ -189,19 +190,28 @@ def build_grid(
         for seed in seeds[algo]
     ]
 
-    def cost(spec: RunSpec) -> float:
-        steps = spec.n_timesteps or 1_000_000
-        return steps * (1.0 if spec.algo in ON_POLICY_ALGOS else 4.0)
+    return sorted(specs, key=estimated_cost, reverse=True)
 
-    return sorted(specs, key=cost, reverse=True)
+
+def estimated_cost(spec: RunSpec) -> float:
+    """
+    Relative cost of a run, to order the grid and estimate the time left.
+
+    :param spec: the run
+    :return: its budget, weighted by 4 for off-policy algorithms (one gradient step per env step)
+    """
+    steps = spec.n_timesteps or 1_000_000
+    return steps * (1.0 if spec.algo in ON_POLICY_ALGOS else 4.0)
 
 
 class _Reporter:
     """Grid progress: a rich progress bar (runs done, elapsed, time left) and one line per finished run."""
 
-    def __init__(self, total: int, n_done_before: int, console: Console):
+    def __init__(self, todo: Sequence[RunSpec], n_done_before: int, console: Console):
         self.console = console
-        self.total = total
+        self.total = len(todo)
+        self.cost_left = sum(estimated_cost(spec) for spec in todo)
+        self.cost_done = 0.0
         self.start = time.perf_counter()
         self.done = 0
         self.progress = Progress(
@@ -214,7 +224,7 @@ class _Reporter:
             TimeRemainingColumn(),
             console=console,
         )
-        self.task = self.progress.add_task("grid", total=total)
+        self.task = self.progress.add_task("grid", total=self.total)
         if n_done_before:
             console.print(f"{n_done_before} run(s) already finished: not redone")
 
@@ -229,7 +239,10 @@ class _Reporter:
         self.done += 1
         self.progress.advance(self.task)
         elapsed = time.perf_counter() - self.start
-        left = elapsed / self.done * (self.total - self.done)
+        # time left from the cost of the runs left (the grid runs the expensive ones first)
+        self.cost_done += estimated_cost(spec)
+        self.cost_left -= estimated_cost(spec)
+        left = elapsed / self.cost_done * max(self.cost_left, 0.0)
         status = "[green]ok[/green]" if info.get("status") == "ok" else f"[red]FAILED[/red] {info.get('error', '')}"
         self.console.print(
             f"[{self.done}/{self.total}] {spec.name}: {status} ({info.get('wall_time_s', 0.0):.0f}s); "
@@ -292,6 +305,14 @@ def run_grid(
     results_dir.mkdir(parents=True, exist_ok=True)
     console = console or Console()
     summary = GridSummary()
+    mismatched = {spec.name: settings_mismatch(results_dir, spec) for spec in specs}
+    mismatched = {name: diff for name, diff in mismatched.items() if diff}
+    if mismatched:
+        details = "; ".join(f"{name}: {diff}" for name, diff in sorted(mismatched.items()))
+        raise SystemExit(
+            f"{results_dir} holds finished runs with other settings ({{setting: (recorded, asked)}}): {details}. "
+            "Use another --results-dir, or delete those runs to redo them."
+        )
     todo = []
     for spec in specs:
         if is_finished(results_dir, spec):
@@ -300,7 +321,7 @@ def run_grid(
             _clean_partial(results_dir, spec)
             todo.append(spec)
 
-    with _Reporter(len(todo), len(summary.skipped), console) as reporter:
+    with _Reporter(todo, len(summary.skipped), console) as reporter:
         if not todo:
             pass
         elif backend == "local":

@@ -189,7 +189,7 @@ def _verdict(table: pd.DataFrame) -> str:
         )
     if not (math.isnan(meso.ctrl_reward) or math.isnan(sac.ctrl_reward)):
         cheaper = "cheaper" if meso.ctrl_reward > sac.ctrl_reward else "more expensive"
-        text += f" Control reward {meso.ctrl_reward:.2f} vs {sac.ctrl_reward:.2f}: MeSO's actions are {cheaper}."
+        text += f" Control reward {meso.ctrl_reward:.4f} vs {sac.ctrl_reward:.4f}: MeSO's actions are {cheaper}."
     return text
 
 
@@ -207,7 +207,7 @@ def markdown_table(table: pd.DataFrame) -> str:
         ci = "n/a" if math.isnan(row.ci_low) else f"[{row.ci_low:.1f}, {row.ci_high:.1f}]"
         lines.append(
             f"| {row.algo} | {row.n_seeds} | {row.timesteps} | {row.final_return_mean:.1f} | {ci} | {_num(row.iqm, '.1f')} "
-            f"| {_num(row.action_smoothness, '.4f')} | {_num(row.ctrl_reward, '.2f')} | {row.wall_time_s:.0f} |"
+            f"| {_num(row.action_smoothness, '.4f')} | {_num(row.ctrl_reward, '.4f')} | {row.wall_time_s:.0f} |"
         )
     return "\n".join(lines)
 
@@ -232,17 +232,24 @@ def _curves(runs: Sequence[dict[str, Any]], column: str) -> dict[tuple[str, str]
     return result
 
 
+def _colors(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One colour per algorithm, the same in every figure."""
+    palette = plt.get_cmap("tab10").colors
+    return {algo: palette[i % len(palette)] for i, algo in enumerate(_algo_order([r["algo"] for r in runs]))}
+
+
 def _plot_over_training(runs: Sequence[dict[str, Any]], column: str, ylabel: str, title: str, path: Path) -> None:
     envs = sorted({r["env_id"] for r in runs})
+    colors = _colors(runs)
     curves = _curves(runs, column)
     fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(5 * max(1, len(envs)), 3.8), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=False):
         algos = _algo_order([a for e, a in curves if e == env])
         for algo in algos:
             curve = curves[(env, algo)]
-            (line,) = ax.plot(curve["timesteps"], curve["mean"], label=algo)
+            ax.plot(curve["timesteps"], curve["mean"], label=algo, color=colors[algo])
             if curve["low"].notna().any():
-                ax.fill_between(curve["timesteps"], curve["low"], curve["high"], color=line.get_color(), alpha=0.2)
+                ax.fill_between(curve["timesteps"], curve["low"], curve["high"], color=colors[algo], alpha=0.2)
         if not algos:
             ax.text(0.5, 0.5, "no data for this metric", ha="center", va="center", transform=ax.transAxes)
         else:
@@ -266,11 +273,13 @@ def _plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
         diffs = run["action_diffs"]
         panels.append((algo, run, diffs[[c for c in diffs.columns if c.startswith("d_")]].to_numpy().T))
     vmax = max((float(np.max(p)) for _, _, p in panels if p.size), default=1.0) or 1.0
-    fig, axes = plt.subplots(max(1, len(panels)), 1, figsize=(9, 1.2 + 1.4 * max(1, len(panels))), squeeze=False)
+    fig, axes = plt.subplots(max(1, len(panels)), 1, figsize=(9, 1.2 + 1.4 * max(1, len(panels))), squeeze=False, sharex=True)
     image = None
     for ax, (algo, run, data) in zip(axes[:, 0], panels, strict=False):
         if data.size:
-            image = ax.imshow(data, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0.0, vmax=vmax)
+            # column j holds |a_(j+1) - a_j|: episode steps t = 1 .. T-1 on the x axis
+            extent = (0.5, data.shape[1] + 0.5, data.shape[0] - 0.5, -0.5)
+            image = ax.imshow(data, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0.0, vmax=vmax, extent=extent)
         ax.set_ylabel(f"{algo}\naction dim")
         ax.set_yticks(range(data.shape[0]))
         smooth = float(data.mean()) if data.size else math.nan
@@ -316,7 +325,11 @@ def write_report(results_dir: str | os.PathLike, output_dir: str | os.PathLike |
             figures / FIGURE_FILES["curves"],
         )
         _plot_over_training(
-            runs, "policy_std", "mean policy std", "Fig. 6: policy std over a replay batch", figures / FIGURE_FILES["std"]
+            runs,
+            "policy_std",
+            "mean policy std",
+            "Fig. 6: policy std (replay batch; on-policy: eval states)",
+            figures / FIGURE_FILES["std"],
         )
         _plot_over_training(
             runs, "q_min_mean", "mean Qmin(s, a)", "Fig. 7: Q estimate over a replay batch", figures / FIGURE_FILES["q"]

@@ -1,0 +1,15 @@
+!!python/object/apply:collections.OrderedDict
+- - - gradient_steps
+    - 1
+  - - learning_starts
+    - 1000
+  - - n_timesteps
+    - 1000000.0
+  - - noise_std
+    - 0.1
+  - - noise_type
+    - normal
+  - - policy
+    - MlpPolicy
+  - - train_freq
+    - 1

@@ -1,0 +1,177 @@
+"""PaperMetricsCallback: every metric equals a hand computation on a scripted env."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.logger import configure
+
+from sb3_meso import MeSO
+from sb3_meso.callbacks import (
+    ACTION_DIFFS_FILE,
+    EVALUATION_FIELDS,
+    EVALUATIONS_FILE,
+    PaperMetricsCallback,
+    action_differences,
+    action_smoothness,
+    mean_q_min,
+    policy_std,
+)
+
+# The scripted policy's actions: a_t depends only on the step t (the observation), so every episode is the same.
+SCRIPT = np.array([[0.5, -1.0], [0.0, 1.0], [1.0, 1.0], [-1.0, 0.0]], dtype=np.float32)
+EPISODE_LENGTH = len(SCRIPT)
+
+
+class ScriptedEnv(gym.Env):
+    """4-step episodes; observation = one-hot step; reward = 1 per step; ``info["reward_ctrl"] = -sum(a**2)``."""
+
+    def __init__(self):
+        self.observation_space = spaces.Box(0.0, 1.0, (EPISODE_LENGTH,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.t = 0
+
+    def _obs(self):
+        obs = np.zeros(EPISODE_LENGTH, dtype=np.float32)
+        obs[min(self.t, EPISODE_LENGTH - 1)] = 1.0
+        return obs
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        info = {"reward_ctrl": -float(np.sum(np.square(action)))}
+        return self._obs(), 1.0 + 0.5 * self.t, False, self.t >= EPISODE_LENGTH, info
+
+
+class ScriptedModel(SAC):
+    """A SAC whose deterministic action is read from SCRIPT by the one-hot step in the observation."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        step = int(np.argmax(observation[0]))
+        return SCRIPT[step][None].copy(), state
+
+
+# Hand computation for one episode of SCRIPT:
+# |a_1 - a_0| = [0.5, 2.0], |a_2 - a_1| = [1.0, 0.0], |a_3 - a_2| = [2.0, 1.0]
+# smoothness = mean of the 6 numbers = (0.5 + 2 + 1 + 0 + 2 + 1) / 6 = 6.5 / 6
+HAND_DIFFS = np.array([[0.5, 2.0], [1.0, 0.0], [2.0, 1.0]])
+HAND_SMOOTHNESS = 6.5 / 6
+# reward_ctrl: -(0.25 + 1) - (0 + 1) - (1 + 1) - (1 + 0) = -5.25
+HAND_CTRL = -5.25
+# return: rewards 1.5 + 2.0 + 2.5 + 3.0 = 9.0
+HAND_RETURN = 9.0
+
+
+def test_action_smoothness_hand_computed():
+    np.testing.assert_allclose(action_differences(SCRIPT), HAND_DIFFS)
+    assert action_smoothness(SCRIPT) == pytest.approx(HAND_SMOOTHNESS)
+    assert action_smoothness(np.array([[0.3, 0.1]])) != action_smoothness(np.array([[0.3, 0.1]]))  # NaN for T < 2
+    # 1-D actions (one action dimension)
+    assert action_smoothness(np.array([0.0, 2.0, 1.0])) == pytest.approx(1.5)
+
+
+def test_callback_metrics_equal_hand_computation(tmp_path):
+    model = ScriptedModel("MlpPolicy", ScriptedEnv(), learning_starts=1000, seed=0, device="cpu")
+    model.set_logger(configure(str(tmp_path / "sb3_log"), ["csv"]))
+    callback = PaperMetricsCallback(ScriptedEnv(), eval_freq=6, n_eval_episodes=3, results_dir=tmp_path, batch_size=5)
+    model.learn(13, callback=callback)
+    # evaluations at 0 (start), 6, 12 (interval) and 13 (end of training)
+    assert [r["timesteps"] for r in callback.records] == [0, 6, 12, 13]
+    for record in callback.records:
+        assert record["n_episodes"] == 3
+        assert record["mean_return"] == pytest.approx(HAND_RETURN)
+        assert record["std_return"] == pytest.approx(0.0)
+        assert record["mean_ep_length"] == EPISODE_LENGTH
+        assert record["action_smoothness"] == pytest.approx(HAND_SMOOTHNESS)
+        assert record["ctrl_reward"] == pytest.approx(HAND_CTRL)
+    # nothing in the replay buffer at timestep 0: no batch measures
+    assert math.isnan(callback.records[0]["policy_std"]) and math.isnan(callback.records[0]["q_min_mean"])
+
+    # Batch measures against a direct computation on the stored transitions (replay buffer holds 13 transitions;
+    # std and Qmin are averaged over a batch, so recompute them over the same kind of batch: the whole buffer).
+    buffer = model.replay_buffer
+    obs = th.as_tensor(buffer.observations[: buffer.pos, 0])
+    actions = th.as_tensor(buffer.actions[: buffer.pos, 0])
+    with th.no_grad():
+        _, log_std, _ = model.actor.get_action_dist_params(obs)
+        q1, q2 = model.critic(obs, actions)
+    assert policy_std(model, obs) == pytest.approx(float(log_std.exp().mean()), rel=1e-6)
+    assert mean_q_min(model, obs, actions) == pytest.approx(float(th.minimum(q1, q2).mean()), rel=1e-6)
+    # the callback's own batch is drawn from those same 13 transitions: its values lie within the per-state range
+    per_state_std = log_std.exp().mean(dim=1)
+    assert per_state_std.min() - 1e-6 <= callback.records[-1]["policy_std"] <= per_state_std.max() + 1e-6
+
+    # results file: one row per evaluation, same values
+    table = pd.read_csv(tmp_path / EVALUATIONS_FILE)
+    assert tuple(table.columns) == EVALUATION_FIELDS
+    assert table["timesteps"].tolist() == [0, 6, 12, 13]
+    np.testing.assert_allclose(table["action_smoothness"], HAND_SMOOTHNESS)
+    np.testing.assert_allclose(table["ctrl_reward"], HAND_CTRL)
+    np.testing.assert_allclose(table["mean_return"], HAND_RETURN)
+    assert table["policy_std"].isna().tolist() == [True, False, False, False]
+    diffs = pd.read_csv(tmp_path / ACTION_DIFFS_FILE)
+    assert diffs["timesteps"].unique().tolist() == [13]
+    assert diffs["step"].tolist() == [1, 2, 3]
+    np.testing.assert_allclose(diffs[["d_0", "d_1"]].to_numpy(), HAND_DIFFS)
+
+    # the same values went through SB3's logger (what TensorBoard would show)
+    logged = pd.read_csv(tmp_path / "sb3_log" / "progress.csv")
+    logged = logged.dropna(subset=["paper/mean_return"])
+    assert logged["time/total_timesteps"].tolist() == [0, 6, 12, 13]
+    np.testing.assert_allclose(logged["paper/action_smoothness"], HAND_SMOOTHNESS)
+    np.testing.assert_allclose(logged["paper/ctrl_reward"], HAND_CTRL)
+    np.testing.assert_allclose(logged["paper/policy_std"].iloc[1:], table["policy_std"].iloc[1:], rtol=1e-6)
+
+
+class NoCtrlEnv(ScriptedEnv):
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = super().step(action)
+        return obs, reward, terminated, truncated, {}
+
+
+def test_no_reward_ctrl_gives_nan(tmp_path):
+    model = ScriptedModel("MlpPolicy", NoCtrlEnv(), learning_starts=1000, seed=0, device="cpu")
+    callback = PaperMetricsCallback(NoCtrlEnv(), eval_freq=0, n_eval_episodes=1, results_dir=tmp_path)
+    model.learn(4, callback=callback)
+    assert [r["timesteps"] for r in callback.records] == [0, 4]
+    assert math.isnan(callback.records[-1]["ctrl_reward"])
+    assert pd.read_csv(tmp_path / EVALUATIONS_FILE)["ctrl_reward"].isna().all()
+
+
+def test_callback_does_not_change_training():
+    """Replay samples for the metrics leave NumPy's RNG alone: training with the callback = training without it."""
+
+    def train(with_callback):
+        model = SAC("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, seed=3, device="cpu")
+        eval_env = gym.make("Pendulum-v1", max_episode_steps=20)
+        callback = PaperMetricsCallback(eval_env, eval_freq=15, n_eval_episodes=1) if with_callback else None
+        model.learn(40, callback=callback)
+        return th.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
+
+    assert th.equal(train(True), train(False))
+
+
+@pytest.mark.parametrize(
+    ("algo", "has_std", "has_q"),
+    [(MeSO, True, True), (SAC, True, True), (TD3, False, True), (PPO, True, False)],
+)
+def test_metrics_per_algorithm(algo, has_std, has_q, tmp_path):
+    kwargs = {"n_steps": 32, "batch_size": 16} if algo is PPO else {"learning_starts": 10, "batch_size": 16}
+    model = algo("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **kwargs)
+    eval_env = gym.make("Pendulum-v1", max_episode_steps=50)
+    callback = PaperMetricsCallback(eval_env, eval_freq=32, n_eval_episodes=1, results_dir=tmp_path)
+    model.learn(64, callback=callback)
+    last = callback.records[-1]
+    assert math.isnan(last["policy_std"]) != has_std
+    assert math.isnan(last["q_min_mean"]) != has_q
+    assert last["mean_ep_length"] == 50
+    assert 0.0 <= last["action_smoothness"] <= 4.0  # Pendulum actions lie in [-2, 2]

@@ -1,0 +1,224 @@
+"""``sb3-meso compare`` on a tiny grid: files, resume, crash reporting, dask backend."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from filelock import FileLock
+
+from sb3_meso import compare
+from sb3_meso._grid import FAIL_ENV_VAR, RUN_FILE, RunSpec, run_local
+from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
+
+ALGOS = ("meso", "ppo")
+ENV = "Pendulum-v1"
+SEEDS = (0, 1)
+N_TIMESTEPS = 300
+EVAL_FREQ = 150
+# PPO's zoo settings for Pendulum collect 4 x 1024 steps per update; shorten its rollouts for a tiny grid.
+TINY_ARGS = [
+    "--algos",
+    *ALGOS,
+    "--envs",
+    ENV,
+    "--seeds",
+    *map(str, SEEDS),
+    "--n-timesteps",
+    str(N_TIMESTEPS),
+    "--eval-freq",
+    str(EVAL_FREQ),
+    "--n-eval-episodes",
+    "1",
+    "--hyperparams",
+    "ppo:n_steps=64",
+    "--n-workers",
+    "2",
+]
+RUN_DIRS = [Path(ENV) / algo / f"seed_{seed}" for algo in ALGOS for seed in SEEDS]
+FAILING = "meso/Pendulum-v1/1"
+
+
+def _run_tiny_grid(results: Path) -> dict[str, object]:
+    """First with one injected crash, then again: ``{"exit_code": ..., "first_info": {run dir: run.json}}``."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv(FAIL_ENV_VAR, FAILING)
+    with pytest.raises(SystemExit) as exc_info:
+        compare.main([*TINY_ARGS, "--results-dir", str(results)])
+    first_info = {str(d): json.loads((results / d / RUN_FILE).read_text()) for d in RUN_DIRS}
+    mp.undo()
+    compare.main([*TINY_ARGS, "--results-dir", str(results)])
+    return {"exit_code": exc_info.value.code, "first_info": first_info}
+
+
+def tiny_grid(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """
+    Run the tiny grid once per test session (shared with test_report.py, and between pytest-xdist workers).
+
+    :return: ``{"dir": results dir, "exit_code": of the first invocation, "first_info": its run.json files}``
+    """
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the session's folder, shared by the workers
+    root = base / "sb3_meso_tiny_grid"
+    with FileLock(str(root) + ".lock"):
+        done = root / "done.json"
+        if not done.is_file():
+            if root.exists():
+                shutil.rmtree(root)
+            root.mkdir(parents=True)
+            done.write_text(json.dumps(_run_tiny_grid(root / "results")))
+        info = json.loads(done.read_text())
+    info["first_info"] = {Path(k): v for k, v in info["first_info"].items()}
+    return {**info, "dir": root / "results"}
+
+
+def _mtimes(results: Path) -> dict[Path, int]:
+    return {d: (results / d / RUN_FILE).stat().st_mtime_ns for d in RUN_DIRS}
+
+
+def test_crash_is_reported_and_the_rest_finish(tmp_path_factory, capsys):
+    grid = tiny_grid(tmp_path_factory)
+    assert grid["exit_code"] == 1
+    first = grid["first_info"]
+    failed = Path(ENV) / "meso" / "seed_1"
+    assert first[failed]["status"] == "error"
+    assert FAIL_ENV_VAR in first[failed]["error"] and "Traceback" in first[failed]["traceback"]
+    assert all(first[d]["status"] == "ok" for d in RUN_DIRS if d != failed)
+    # the second invocation retried the crashed run, and only it
+    results = grid["dir"]
+    infos = {d: json.loads((results / d / RUN_FILE).read_text()) for d in RUN_DIRS}
+    assert all(info["status"] == "ok" for info in infos.values())
+    assert [d for d in RUN_DIRS if infos[d]["started_at"] != first[d]["started_at"]] == [failed]
+
+
+def test_tiny_grid_writes_every_file(tmp_path_factory):
+    results = tiny_grid(tmp_path_factory)["dir"]
+    assert sorted(p.relative_to(results) for p in results.glob("*/*/seed_*")) == sorted(RUN_DIRS)
+    for d in RUN_DIRS:
+        run = results / d
+        info = json.loads((run / RUN_FILE).read_text())
+        assert (info["algo"], info["env_id"], info["status"]) == (d.parts[1], ENV, "ok")
+        assert info["wall_time_s"] > 0 and info["n_timesteps"] == N_TIMESTEPS
+        evaluations = pd.read_csv(run / EVALUATIONS_FILE)
+        assert evaluations["timesteps"].iloc[0] == 0 and evaluations["timesteps"].iloc[-1] >= N_TIMESTEPS
+        assert evaluations["mean_ep_length"].eq(200).all()
+        diffs = pd.read_csv(run / ACTION_DIFFS_FILE)
+        assert len(diffs) == 199 and list(diffs.columns) == ["timesteps", "step", "d_0"]
+        # the zoo's own files: hyperparameters used, and the saved model
+        zoo_run = run / "zoo" / d.parts[1] / f"{ENV}_1"
+        assert (zoo_run / ENV / "config.yml").is_file()
+        assert (zoo_run / f"{ENV}.zip").is_file()
+        assert (run / "log.txt").is_file()
+    meso_info = json.loads((results / RUN_DIRS[0] / RUN_FILE).read_text())
+    # meso got its hyperparameters from our meso.yml (beta), PPO the override on top of the zoo's file
+    assert meso_info["hyperparams"]["beta"] == 0.7
+    ppo_info = json.loads((results / RUN_DIRS[2] / RUN_FILE).read_text())
+    assert ppo_info["hyperparams"]["n_steps"] == 64 and ppo_info["hyperparams"]["n_envs"] == 4
+    # PPO: 4 envs x 64 steps per rollout: 300 steps take 2 rollouts
+    assert pd.read_csv(results / RUN_DIRS[2] / EVALUATIONS_FILE)["timesteps"].iloc[-1] == 512
+    # off-policy runs record Q, PPO does not
+    assert pd.read_csv(results / RUN_DIRS[0] / EVALUATIONS_FILE)["q_min_mean"].notna().any()
+    assert pd.read_csv(results / RUN_DIRS[2] / EVALUATIONS_FILE)["q_min_mean"].isna().all()
+
+
+def test_rerun_does_nothing_and_deleted_run_is_redone(tmp_path_factory, tmp_path):
+    results = tmp_path / "results"
+    shutil.copytree(tiny_grid(tmp_path_factory)["dir"], results)
+    specs = compare.build_grid(
+        ALGOS,
+        [ENV],
+        {a: list(SEEDS) for a in ALGOS},
+        {ENV: N_TIMESTEPS},
+        {ENV: EVAL_FREQ},
+        n_eval_episodes=1,
+        hyperparams={"ppo": {"n_steps": 64}},
+    )
+    before = _mtimes(results)
+    summary = compare.run_grid(specs, results, n_workers=2)
+    assert (len(summary.skipped), summary.completed, summary.failed) == (4, [], [])
+    assert _mtimes(results) == before
+
+    # one run deleted, another one interrupted (only a stale .partial folder with junk is left)
+    redo_deleted, redo_interrupted = RUN_DIRS[1], RUN_DIRS[2]
+    shutil.rmtree(results / redo_deleted)
+    shutil.rmtree(results / redo_interrupted)
+    partial = results / redo_interrupted.with_name(redo_interrupted.name + ".partial")
+    (partial / "zoo").mkdir(parents=True)
+    (partial / "junk.txt").write_text("left by a killed run")
+    summary = compare.run_grid(specs, results, n_workers=2)
+    assert sorted(s.relative_dir() for s in summary.completed) == sorted([redo_deleted, redo_interrupted])
+    assert len(summary.skipped) == 2 and summary.failed == []
+    after = _mtimes(results)
+    assert all(after[d] == before[d] for d in RUN_DIRS if d not in (redo_deleted, redo_interrupted))
+    assert not partial.exists() and not (results / redo_interrupted / "junk.txt").exists()
+    # the redone runs are the same runs (same seed: same numbers)
+    original = tiny_grid(tmp_path_factory)["dir"]
+    for d in (redo_deleted, redo_interrupted):
+        new = pd.read_csv(results / d / EVALUATIONS_FILE).drop(columns="wall_time_s")
+        old = pd.read_csv(original / d / EVALUATIONS_FILE).drop(columns="wall_time_s")
+        pd.testing.assert_frame_equal(new, old)
+
+
+def test_other_settings_are_refused(tmp_path_factory):
+    results = tiny_grid(tmp_path_factory)["dir"]
+    before = _mtimes(results)
+    args = [a if a != str(N_TIMESTEPS) else "400" for a in TINY_ARGS]
+    with pytest.raises(SystemExit, match="other settings") as exc_info:
+        compare.main([*args, "--results-dir", str(results)])
+    assert "'n_timesteps': (300, 400)" in str(exc_info.value)
+    assert _mtimes(results) == before
+
+
+def test_bad_env_id_is_recorded(tmp_path):
+    info = run_local(RunSpec(algo="sac", env_id="NoSuchEnv-v0", seed=0, n_timesteps=10), str(tmp_path))
+    assert info["status"] == "error" and "NoSuchEnv" in info["error"]
+    on_disk = json.loads((tmp_path / "NoSuchEnv-v0" / "sac" / "seed_0" / RUN_FILE).read_text())
+    assert on_disk["status"] == "error" and "NoSuchEnv" in on_disk["traceback"]
+
+
+def test_cli_parsing():
+    envs = ["Pendulum-v1", "Hopper-v5"]
+    assert compare.parse_per_env(["5000", "Hopper-v5=1e4"], envs, 0, "--n-timesteps") == {
+        "Pendulum-v1": 5000,
+        "Hopper-v5": 10000,
+    }
+    assert compare.parse_algo_seeds(["td3=0,1"], ["meso", "td3"], [0, 1, 2]) == {"meso": [0, 1, 2], "td3": [0, 1]}
+    assert compare.parse_hyperparams(["td3:learning_starts=1000", "td3:policy_kwargs=dict(net_arch=[64])"], ["td3"]) == {
+        "td3": {"learning_starts": 1000, "policy_kwargs": "dict(net_arch=[64])"}
+    }
+    with pytest.raises(SystemExit):
+        compare.parse_per_env(["Walker2d-v5=10"], envs, 0, "--n-timesteps")
+    with pytest.raises(SystemExit):
+        compare.parse_hyperparams(["learning_starts=1000"], ["td3"])
+    grid = compare.build_grid(
+        ["ppo", "meso"], envs, {"ppo": [0], "meso": [0, 1]}, {"Pendulum-v1": 100, "Hopper-v5": 200}, dict.fromkeys(envs, 50)
+    )
+    assert len(grid) == 6
+    # most expensive first: off-policy on the longest budget
+    assert (grid[0].algo, grid[0].env_id) == ("meso", "Hopper-v5") and grid[-1].algo == "ppo"
+
+
+def test_dask_backend_gives_the_same_files(tmp_path_factory, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    local = tiny_grid(tmp_path_factory)["dir"]
+    results = tmp_path / "dask_results"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        compare.main(
+            [*TINY_ARGS, "--results-dir", str(results), "--backend", "dask", "--scheduler-address", cluster.scheduler_address]
+        )
+    local_files = sorted(
+        p.relative_to(local)
+        for p in local.rglob("*")
+        if p.is_file() and p.name not in ("report.md", "summary.csv") and "figures" not in p.parts
+    )
+    dask_files = sorted(p.relative_to(results) for p in results.rglob("*") if p.is_file())
+    assert dask_files == local_files
+    for d in RUN_DIRS:
+        assert json.loads((results / d / RUN_FILE).read_text())["status"] == "ok"
+        for name in (EVALUATIONS_FILE, ACTION_DIFFS_FILE):
+            new = pd.read_csv(results / d / name).drop(columns="wall_time_s", errors="ignore")
+            old = pd.read_csv(local / d / name).drop(columns="wall_time_s", errors="ignore")
+            pd.testing.assert_frame_equal(new, old)

@@ -1,0 +1,139 @@
+"""``sb3-meso report``: the Markdown table's numbers equal numbers recomputed from the raw files; every figure exists."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+from test_compare import ALGOS, ENV, SEEDS, tiny_grid
+
+from sb3_meso import report
+from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _table_rows(markdown: str, env: str) -> dict[str, list[str]]:
+    """The cells of the table under ``## env``, by algorithm."""
+    section = markdown.split(f"## {env}\n", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ") and not line.startswith("| algorithm")]
+    cells = [[c.strip() for c in row.strip("|").split("|")] for row in rows if "---" not in row]
+    return {c[0]: c[1:] for c in cells}
+
+
+def _ci(values):
+    result = stats.bootstrap(
+        (np.asarray(values, dtype=float),),
+        np.mean,
+        n_resamples=10_000,
+        method="percentile",
+        rng=np.random.default_rng(0),
+    )
+    return f"[{result.confidence_interval.low:.1f}, {result.confidence_interval.high:.1f}]"
+
+
+def _assert_figures(output: Path, envs):
+    names = [*report.FIGURE_FILES.values(), *(report.heatmap_file(env) for env in envs)]
+    for name in names:
+        data = (output / report.FIGURES_DIR / name).read_bytes()
+        assert data.startswith(PNG_MAGIC) and len(data) > 5_000, name
+        assert f"({report.FIGURES_DIR}/{name})" in (output / report.REPORT_FILE).read_text()
+
+
+def test_report_on_tiny_grid(tmp_path_factory, tmp_path):
+    results = tiny_grid(tmp_path_factory)["dir"]
+    report.main([str(results), "--output-dir", str(tmp_path)])
+    markdown = (tmp_path / report.REPORT_FILE).read_text()
+    _assert_figures(tmp_path, [ENV])
+    rows = _table_rows(markdown, ENV)
+    assert sorted(rows) == sorted(ALGOS)
+    for algo in ALGOS:
+        runs = [results / ENV / algo / f"seed_{seed}" for seed in SEEDS]
+        finals = [pd.read_csv(run / EVALUATIONS_FILE).iloc[-1] for run in runs]
+        walls = [json.loads((run / "run.json").read_text())["wall_time_s"] for run in runs]
+        returns = [f["mean_return"] for f in finals]
+        n_seeds, steps, mean, ci, iqm, smooth, ctrl, wall = rows[algo]
+        assert int(n_seeds) == len(SEEDS)
+        assert int(steps) == int(finals[0]["timesteps"])
+        assert mean == f"{np.mean(returns):.1f}"
+        assert ci == _ci(returns)
+        assert iqm == "n/a"  # 2 seeds < IQM_MIN_SEEDS
+        assert smooth == f"{np.mean([f['action_smoothness'] for f in finals]):.4f}"
+        assert ctrl == "n/a"  # Pendulum reports no reward_ctrl
+        assert wall == f"{np.mean(walls):.0f}"
+    summary = pd.read_csv(tmp_path / report.SUMMARY_FILE)
+    assert sorted(summary["algo"]) == sorted(ALGOS)
+
+
+def _write_run(root: Path, env: str, algo: str, seed: int, returns, smoothness, ctrl, wall, status="ok"):
+    run = root / env / algo / f"seed_{seed}"
+    run.mkdir(parents=True)
+    info = {"algo": algo, "env_id": env, "seed": seed, "status": status, "wall_time_s": wall}
+    if status != "ok":
+        info["error"] = "RuntimeError: boom"
+    (run / "run.json").write_text(json.dumps(info))
+    if status != "ok":
+        return
+    rows = []
+    for i, ret in enumerate(returns):
+        rows.append(
+            {
+                "timesteps": 100 * i,
+                "wall_time_s": 1.0 + i,
+                "n_episodes": 2,
+                "mean_return": ret,
+                "std_return": 0.0,
+                "mean_ep_length": 10,
+                "action_smoothness": smoothness[i],
+                "ctrl_reward": ctrl[i],
+                "policy_std": 0.5 - 0.1 * i if algo != "td3" else math.nan,
+                "q_min_mean": float(i + seed),
+            }
+        )
+    pd.DataFrame(rows, columns=list(EVALUATION_FIELDS)).to_csv(run / EVALUATIONS_FILE, index=False)
+    pd.DataFrame({"timesteps": 200, "step": [1, 2, 3], "d_0": [0.1, 0.2, 0.3], "d_1": [0.0, 0.5, 1.0]}).to_csv(
+        run / ACTION_DIFFS_FILE, index=False
+    )
+
+
+def test_report_numbers_on_hand_made_results(tmp_path):
+    # meso: 5 seeds with final returns 1, 2, 3, 4, 100 -> mean 22.0, IQM (mean of 2, 3, 4) = 3.0
+    finals = [1.0, 2.0, 3.0, 4.0, 100.0]
+    for seed, final in enumerate(finals):
+        _write_run(
+            tmp_path,
+            "Hopper-v5",
+            "meso",
+            seed,
+            [0.0, 0.5, final],
+            [0.3, 0.2, 0.1 * (seed + 1)],
+            [-5, -4, -2.0 - seed],
+            wall=10.0 * (seed + 1),
+        )
+    # td3: 3 seeds, final 10, 20, 60 -> mean 30.0, no IQM; smoothness 0.2, ctrl -1 / -2 / -3 -> -2.00
+    for seed, final in enumerate([10.0, 20.0, 60.0]):
+        _write_run(tmp_path, "Hopper-v5", "td3", seed, [0.0, 1.0, final], [0.5, 0.4, 0.2], [-9, -9, -1.0 - seed], wall=7.0)
+    _write_run(tmp_path, "Hopper-v5", "td3", 3, [], [], [], wall=1.0, status="error")
+
+    report.write_report(tmp_path)
+    markdown = (tmp_path / report.REPORT_FILE).read_text()
+    _assert_figures(tmp_path, ["Hopper-v5"])
+    rows = _table_rows(markdown, "Hopper-v5")
+    assert list(rows) == ["meso", "td3"]
+    # meso: smoothness mean(0.1 .. 0.5) = 0.3; ctrl mean(-2 .. -6) = -4.0; wall mean(10 .. 50) = 30
+    assert rows["meso"] == ["5", "200", "22.0", _ci(finals), "3.0", "0.3000", "-4.0000", "30"]
+    assert rows["td3"] == ["3", "200", "30.0", _ci([10.0, 20.0, 60.0]), "n/a", "0.2000", "-2.0000", "7"]
+    lo, hi = (float(x) for x in rows["meso"][3].strip("[]").split(","))
+    assert 1.0 <= lo < 22.0 < hi <= 100.0
+    assert "`td3/Hopper-v5/3`: RuntimeError: boom" in markdown
+    assert "8 finished run(s), 1 failed" in markdown
+
+
+def test_bootstrap_and_iqm_edge_cases():
+    assert report.bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)
+    assert all(math.isnan(v) for v in report.bootstrap_ci([1.0]))
+    assert report.iqm([5.0, 1.0, 100.0, 3.0, 2.0]) == pytest.approx(10.0 / 3.0)  # middle three: 2, 3, 5
+    assert math.isnan(report.iqm([1.0, 2.0, 3.0, 4.0]))
