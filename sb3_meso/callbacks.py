@@ -43,6 +43,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, sync_envs_normalization
 
@@ -223,44 +224,38 @@ class PaperMetricsCallback(BaseCallback):
     # --- measures -----------------------------------------------------------------------------------------
     def _run_episodes(self) -> tuple[list[float], list[int], list[float], list[float], list[np.ndarray], list[Any]]:
         """Run ``n_eval_episodes`` episodes; return returns, lengths, smoothness, ctrl sums, episode actions, obs."""
-        env = self.eval_env
-        returns: list[float] = []
-        lengths: list[int] = []
         smoothness: list[float] = []
         ctrl: list[float] = []
         episode_actions: list[np.ndarray] = []
         visited: list[Any] = []
-        obs = env.reset()
-        for _ in range(self.n_eval_episodes):
-            states = None
-            episode_start = np.ones((1,), dtype=bool)
-            actions: list[np.ndarray] = []
-            total_reward, total_ctrl, has_ctrl, length = 0.0, 0.0, False, 0
-            while True:
-                visited.append(obs)
-                action, states = self.model.predict(
-                    obs, state=states, episode_start=episode_start, deterministic=self.deterministic
-                )
-                obs, rewards, dones, infos = env.step(action)
-                actions.append(np.asarray(action[0], dtype=np.float64).reshape(-1))
-                total_reward += float(rewards[0])
-                length += 1
-                info = infos[0]
-                if "reward_ctrl" in info:
-                    has_ctrl = True
-                    total_ctrl += float(info["reward_ctrl"])
-                episode_start = dones
-                if dones[0]:
-                    # Monitor's record holds the return before any reward-changing wrapper (as evaluate_policy does).
-                    episode = info.get("episode")
-                    returns.append(float(episode["r"]) if episode is not None else total_reward)
-                    lengths.append(int(episode["l"]) if episode is not None else length)
-                    break
-            episode_array = np.stack(actions)
-            episode_actions.append(episode_array)
-            smoothness.append(action_smoothness(episode_array))
-            ctrl.append(total_ctrl if has_ctrl else math.nan)
-        return returns, lengths, smoothness, ctrl, episode_actions, visited
+        current_actions: list[np.ndarray] = []
+        current_ctrl: list[float] = []
+
+        def record_step(locals_: dict[str, Any], _globals: dict[str, Any]) -> None:
+            # Called by evaluate_policy after each step of the (single) evaluation env.
+            visited.append(locals_["observations"])
+            current_actions.append(np.asarray(locals_["actions"][locals_["i"]], dtype=np.float64).reshape(-1))
+            if "reward_ctrl" in locals_["info"]:
+                current_ctrl.append(float(locals_["info"]["reward_ctrl"]))
+            if locals_["done"]:
+                episode = np.stack(current_actions)
+                episode_actions.append(episode)
+                smoothness.append(action_smoothness(episode))
+                ctrl.append(sum(current_ctrl) if current_ctrl else math.nan)
+                current_actions.clear()
+                current_ctrl.clear()
+
+        # Returns and lengths as evaluate_policy reports them (Monitor's, before reward-changing wrappers).
+        returns, lengths = evaluate_policy(
+            self.model,
+            self.eval_env,
+            n_eval_episodes=self.n_eval_episodes,
+            deterministic=self.deterministic,
+            callback=record_step,
+            return_episode_rewards=True,
+            warn=False,
+        )
+        return list(map(float, returns)), list(map(int, lengths)), smoothness, ctrl, episode_actions, visited
 
     def _batch_measures(self, visited: list[Any]) -> tuple[float, float]:
         model = self.model
