@@ -4,8 +4,8 @@ Time a whole ``learn()`` (env steps, replay, gradient steps, logging) of SB3 SAC
     python benchmarks/learn_time.py                          # HalfCheetah-v5, 20k steps, 1 torch thread
     python benchmarks/learn_time.py --env Hopper-v5 --timesteps 5000
 
-Both run with their defaults (MeSO: the ensemble-critic fast path), the same seed and ``learning_starts``,
-one after the other; the figure is environment steps per second over the whole ``learn`` call.
+Both run with their defaults (MeSO: the fast path, i.e. the ensemble critic and the fused update), the same seed
+and ``learning_starts``, one after the other; the figure is environment steps per second over the whole ``learn`` call.
 """
 
 import argparse

@@ -48,8 +48,14 @@ def _meso_sb3_layout(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
     return MeSO("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0, policy_kwargs=policy_kwargs)
 
 
+@variant("MeSO (ensemble, autograd)")
+def _meso_ensemble_autograd(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
+    return MeSO("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0, fused_update=False)
+
+
 @variant("MeSO (fast path)")
 def _meso_fast(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
+    # The default: ensemble critic and the fused (closed-form gradient) update
     return MeSO("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0)
 
 
@@ -149,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{args.rounds} rounds x {args.steps} steps after {args.warmup} warm-up steps; "
         f"median {args.clock}-clock ms per gradient step"
     )
-    header = f"{'env':<16} {'batch':>5}  {'variant':<24} {'ms/step':>8}  {'/ SB3 SAC':>9}"
+    header = f"{'env':<16} {'batch':>5}  {'variant':<26} {'ms/step':>8}  {'/ SB3 SAC':>9}"
     print(header)
     print("-" * len(header))
     for env_id in args.envs:
@@ -157,7 +163,7 @@ def main(argv: list[str] | None = None) -> None:
             times = benchmark(env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock)
             baseline = times["SB3 SAC"]
             for name, ms in times.items():
-                print(f"{env_id:<16} {batch_size:>5}  {name:<24} {ms:>8.2f}  {ms / baseline:>9.3f}")
+                print(f"{env_id:<16} {batch_size:>5}  {name:<26} {ms:>8.2f}  {ms / baseline:>9.3f}")
             if args.profile:
                 profile(env_id, batch_size, args.steps, args.warmup)
 

@@ -91,29 +91,20 @@ def squashed_log_prob(gaussian_actions, mean, std):
     return gaussian_log_density(gaussian_actions, mean, std) - th.log(1 - th.tanh(gaussian_actions) ** 2 + 1e-6).sum(-1)
 
 
-class Recorder:
-    """Wraps the model's sampling so the test can replay the exact random draws in its own computation."""
+def replay_draws(seed: int, batch: int, action_dim: int, n_ratio_samples: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """
+    The standard-normal draws of one gradient step seeded with ``seed``, in the order the update makes them:
+    a_1 ~ pi(.|s), a' ~ pi(.|s'), then a_2..a_K ~ pi(.|s). A different order in the model fails the test.
+    """
+    gen = th.Generator().manual_seed(seed)
+    first = th.empty(batch, action_dim).normal_(generator=gen)
+    next_state = th.empty(batch, action_dim).normal_(generator=gen)
+    extra = th.empty(n_ratio_samples - 1, batch, action_dim).normal_(generator=gen)
+    return first, next_state, extra
 
-    def __init__(self, model, monkeypatch):
-        self.calls: list[th.Tensor] = []
-        self.extra: list[th.Tensor] = []
-        actor = model.actor
-        original = actor.action_log_prob
 
-        def action_log_prob(obs):
-            out = original(obs)
-            self.calls.append(actor.action_dist.gaussian_actions.detach().clone())
-            return out
-
-        monkeypatch.setattr(actor, "action_log_prob", action_log_prob)
-        original_sample = th.distributions.Normal.sample
-
-        def sample(dist, sample_shape=()):
-            out = original_sample(dist, sample_shape)
-            self.extra.append(out.clone())
-            return out
-
-        monkeypatch.setattr(th.distributions.Normal, "sample", sample)
+# (ensemble_critic, fused_update) of the three gradient steps MeSO has
+UPDATES = {"sb3_layout": (False, False), "ensemble_autograd": (True, False), "fused": (True, True)}
 
 
 def make_fixed_batch(obs_dim: int, action_dim: int, batch: int) -> ReplayBufferSamples:
@@ -127,9 +118,9 @@ def make_fixed_batch(obs_dim: int, action_dim: int, batch: int) -> ReplayBufferS
     )
 
 
-@pytest.mark.parametrize("ensemble_critic", [True, False])
+@pytest.mark.parametrize("update", list(UPDATES))
 @pytest.mark.parametrize("n_ratio_samples", [2, 4])
-def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, ensemble_critic):
+def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update):
     beta, weight, alpha, gamma, lr = 0.7, 3.0, 0.3, 0.97, 1e-3
     model = MeSO(
         "MlpPolicy",
@@ -142,20 +133,23 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, ensemble_cr
         gamma=gamma,
         learning_rate=lr,
         ratio_clip=(0.9, 1.1),
-        policy_kwargs=dict(net_arch=[8, 8], ensemble_critic=ensemble_critic),
+        policy_kwargs=dict(net_arch=[8, 8], ensemble_critic=UPDATES[update][0]),
+        fused_update=UPDATES[update][1],
         seed=0,
     )
+    assert model.uses_fused_update is UPDATES[update][1]
     logger = RecordingLogger()
     model.set_logger(logger)
     model._current_progress_remaining = 0.4
     batch = make_fixed_batch(3, 1, 16)
     monkeypatch.setattr(model.replay_buffer, "sample", lambda *args, **kwargs: batch)
-    recorder = Recorder(model, monkeypatch)
 
     actor_before = {k: v.clone() for k, v in model.actor.state_dict().items()}
     critic_before = {k: v.clone() for k, v in model.critic.state_dict().items()}
     target_before = {k: v.clone() for k, v in model.critic_target.state_dict().items()}
+    th.manual_seed(11)
     model.train(gradient_steps=1, batch_size=16)
+    noise_first, noise_next, noise_extra = replay_draws(11, 16, 1, n_ratio_samples)
     critic_after = {k: v.clone() for k, v in model.critic.state_dict().items()}
 
     def actor_params(state, obs):
@@ -170,8 +164,8 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, ensemble_cr
 
     # Critic target, Eq. (17), with alpha' = alpha * w * p
     alpha_prime = alpha * weight * 0.4
-    g_next = recorder.calls[1]
     next_mean, next_std = actor_params(actor_before, batch.next_observations)
+    g_next = next_mean + noise_next * next_std
     next_log_prob = squashed_log_prob(g_next, next_mean, next_std).reshape(-1, 1)
     next_q = q_min(target_before, batch.next_observations, th.tanh(g_next))
     y = batch.rewards + (1 - batch.dones) * gamma * (next_q - alpha_prime * next_log_prob)
@@ -179,9 +173,9 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, ensemble_cr
     critic_loss = 0.5 * sum(((mlp_forward(q_buffer, critic_layers(critic_before, j)) - y) ** 2).mean() for j in (0, 1))
 
     # Ratio, Eq. (15) with the self-normalised log Z estimate, from the critic after its update
-    g1 = recorder.calls[0]
     mean, std = actor_params(actor_before, batch.observations)
-    samples = th.cat([g1.unsqueeze(0), recorder.extra[0]], dim=0)  # (K, B, A)
+    g1 = mean + noise_first * std
+    samples = th.cat([g1.unsqueeze(0), mean + noise_extra * std], dim=0)  # (K, B, A)
     assert samples.shape == (n_ratio_samples, 16, 1)
     log_pis = squashed_log_prob(samples, mean, std)  # (K, B)
     qs = th.stack([q_min(critic_after, batch.observations, th.tanh(s)).squeeze(-1) for s in samples])
@@ -203,8 +197,7 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, ensemble_cr
     # The actor's gradient: full reparameterised gradient of log pi and Qmin, ratio detached (Eq. 16).
     leaves = {k: v.clone().requires_grad_(True) for k, v in actor_before.items()}
     mean_g, std_g = actor_params(leaves, batch.observations)
-    noise = ((g1 - mean) / std).detach()
-    g1_g = mean_g + std_g * noise
+    g1_g = mean_g + std_g * noise_first
     log_pi_g = squashed_log_prob(g1_g, mean_g, std_g)
     q_g = q_min(critic_after, batch.observations, th.tanh(g1_g)).squeeze(-1)
     hand_loss = (alpha * (1 - beta * ratio.detach()) * log_pi_g - q_g).mean()

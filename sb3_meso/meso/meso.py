@@ -9,18 +9,24 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, ReplayBufferSamples, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.distributions import Normal
 from torch.nn import functional as F
 
-from sb3_meso.meso.policies import CnnPolicy, EnsembleContinuousCritic, MlpPolicy, MultiInputPolicy, SACPolicy
+from sb3_meso.meso.fused import FusedMlpUpdate, fused_update_unsupported
+from sb3_meso.meso.policies import (
+    CnnPolicy,
+    EnsembleContinuousCritic,
+    MlpPolicy,
+    MultiInputPolicy,
+    SACPolicy,
+    squashed_log_prob,
+)
 
 SelfMeSO = TypeVar("SelfMeSO", bound="MeSO")
 
 ALPHA_PRIME_SCHEDULES = ("linear", "constant")
-# Same epsilon as SB3's SquashedDiagGaussianDistribution / TanhBijector log-prob correction.
-_TANH_EPSILON = 1e-6
 
 
 def _check_non_negative(name: str, value: Any) -> float:
@@ -76,16 +82,6 @@ def _q_values(critic: ContinuousCritic | EnsembleContinuousCritic, obs: PyTorchO
     if isinstance(critic, EnsembleContinuousCritic):
         return critic.q_values(obs, actions)
     return th.cat(critic(obs, actions), dim=1)
-
-
-def _squashed_log_prob(gaussian: Normal, gaussian_actions: th.Tensor) -> th.Tensor:
-    """
-    Log-probability of ``tanh(gaussian_actions)`` under the tanh-squashed ``gaussian``, summed over the
-    last (action) dimension, for samples of any leading shape: SB3's squashed log-prob formula, which only
-    accepts a single (batch, action) matrix.
-    """
-    log_prob = gaussian.log_prob(gaussian_actions).sum(dim=-1)
-    return log_prob - th.log(1 - th.tanh(gaussian_actions) ** 2 + _TANH_EPSILON).sum(dim=-1)
 
 
 class MeSO(SAC):
@@ -152,6 +148,11 @@ class MeSO(SAC):
     :param n_ratio_samples: number ``K`` of actions per state used for the self-normalised estimate of
         ``log Z(s)`` in the ratio (the actor's reparameterised action plus ``K - 1`` further draws from the
         same distribution). With ``K = 1`` the ratio is always 1 (a warning says so). Must be an int >= 1.
+    :param fused_update: compute the gradient step's gradients in closed form, into buffers reused from step
+        to step, instead of with autograd (``sb3_meso/meso/fused.py``; the same update up to float32 rounding,
+        and faster). It applies where the policy allows it, i.e. ``MlpPolicy`` with ReLU layers, the ensemble
+        critic and no gSDE; elsewhere, and with ``fused_update=False``, the autograd step runs.
+        ``uses_fused_update`` says which one runs.
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -199,6 +200,7 @@ class MeSO(SAC):
         alpha_prime_schedule: str | Schedule = "linear",
         ratio_clip: tuple[float, float] = (0.8, 1.2),
         n_ratio_samples: int = 2,
+        fused_update: bool = True,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -213,6 +215,10 @@ class MeSO(SAC):
         self.alpha_prime_schedule = _check_alpha_prime_schedule(alpha_prime_schedule)
         self.ratio_clip = _check_ratio_clip(ratio_clip)
         self.n_ratio_samples = _check_n_ratio_samples(n_ratio_samples, self.beta)
+        if not isinstance(fused_update, bool):
+            raise ValueError(f"`fused_update` must be a bool, got {fused_update!r}")
+        self.fused_update = fused_update
+        self._fused_update: FusedMlpUpdate | None = None
         super().__init__(
             policy,
             env,
@@ -248,6 +254,22 @@ class MeSO(SAC):
         super()._setup_model()
         # ``load`` restores attributes from JSON, where the ``ratio_clip`` tuple became a list.
         self.ratio_clip = _check_ratio_clip(self.ratio_clip)
+        self._fused_update = None
+        if self.fused_update:
+            unsupported = fused_update_unsupported(self)
+            if unsupported is None:
+                self._fused_update = FusedMlpUpdate()
+            elif self.verbose >= 1:
+                print(f"MeSO: the fused update does not support {unsupported}; the autograd step runs instead")
+
+    @property
+    def uses_fused_update(self) -> bool:
+        """Whether ``train`` runs the closed-form gradient step (see ``fused_update``)."""
+        return self._fused_update is not None
+
+    def _excluded_save_params(self) -> list[str]:
+        # The fused update only holds scratch buffers; it is rebuilt by ``_setup_model`` on load.
+        return [*super()._excluded_save_params(), "_fused_update"]
 
     def alpha_prime_factor(self, progress_remaining: float | None = None) -> float:
         """
@@ -305,79 +327,10 @@ class MeSO(SAC):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             # For n-step replay, discount factor is gamma**n_steps (when no early termination)
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-
-            # `log_std` may have changed between two gradient steps
-            if self.use_sde:
-                self.actor.reset_noise()
-
-            # a_1 ~ pi(.|s), reparameterised
-            actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
-            log_prob = log_prob.reshape(-1, 1)
-            # Keep pi(.|s): the next-state call below replaces the actor's distribution.
-            gaussian_pi = self.actor.action_dist.distribution
-            stats["policy_std"].append(gaussian_pi.stddev.detach().mean())
-
-            # Temperature alpha: unchanged from SAC
-            ent_coef_loss = None
-            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                ent_coef = th.exp(self.log_ent_coef.detach())
-                assert isinstance(self.target_entropy, float)
-                ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
-                stats["ent_coef_loss"].append(ent_coef_loss.detach())
+            if self._fused_update is not None:
+                self._fused_update.gradient_step(self, replay_data, discounts, alpha_prime_factor, n_ratio_samples, stats)
             else:
-                ent_coef = self.ent_coef_tensor
-            stats["ent_coef"].append(ent_coef)
-
-            if ent_coef_loss is not None and self.ent_coef_optimizer is not None:
-                self.ent_coef_optimizer.zero_grad()
-                ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
-
-            alpha_prime = ent_coef * alpha_prime_factor
-            stats["alpha_prime"].append(alpha_prime)
-
-            with th.no_grad():
-                next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
-                next_q_values = _q_values(self.critic_target, replay_data.next_observations, next_actions)
-                next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
-                # Eq. (17): the entropy term of the target uses alpha', not alpha
-                next_q_values = next_q_values - alpha_prime * next_log_prob.reshape(-1, 1)
-                target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
-
-            # Eq. (18), summed over the critics
-            current_q_values = self.critic(replay_data.observations, replay_data.actions)
-            critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
-            assert isinstance(critic_loss, th.Tensor)
-            stats["critic_loss"].append(critic_loss.detach())
-
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
-
-            # Eq. (15)/(16), multiplied through by alpha: alpha * log pi - beta * alpha * w * log pi - Qmin
-            if n_ratio_samples > 1:
-                min_qf_pi, ratio, clip_fraction = self._actor_q_and_ratio(
-                    replay_data.observations, actions_pi, log_prob, gaussian_pi, ent_coef
-                )
-            else:
-                q_values_pi = _q_values(self.critic, replay_data.observations, actions_pi)
-                min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
-                # K = 1: the self-normalised ratio is exactly 1
-                ratio, clip_fraction = th.ones_like(min_qf_pi), th.zeros((), device=self.device)
-            stats["q_mean"].append(min_qf_pi.detach().mean())
-            if self.beta > 0:
-                stats["ratio_mean"].append(ratio.mean())
-                stats["ratio_clip_fraction"].append(clip_fraction)
-                log_prob_weight = ent_coef * (1 - self.beta * ratio)
-            else:
-                log_prob_weight = ent_coef
-            actor_loss = (log_prob_weight * log_prob - min_qf_pi).mean()
-            stats["actor_loss"].append(actor_loss.detach())
-
-            self.actor.optimizer.zero_grad()
-            # The critic is frozen in this pass (spec section 2): only the actor's gradients are computed.
-            actor_loss.backward(inputs=actor_params)
-            self.actor.optimizer.step()
+                self._gradient_step(replay_data, discounts, alpha_prime_factor, n_ratio_samples, actor_params, stats)
 
             if gradient_step % self.target_update_interval == 0:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
@@ -386,6 +339,98 @@ class MeSO(SAC):
 
         self._n_updates += gradient_steps
         self._record_stats(stats)
+
+    def _gradient_step(
+        self,
+        replay_data: ReplayBufferSamples,
+        discounts: th.Tensor | float,
+        alpha_prime_factor: float,
+        n_ratio_samples: int,
+        actor_params: list[th.nn.Parameter],
+        stats: dict[str, list[th.Tensor]],
+    ) -> None:
+        """
+        One gradient step of the temperature, the critics and the actor, with autograd (every policy).
+
+        :param replay_data: the sampled minibatch
+        :param discounts: ``gamma`` (or ``gamma ** n`` per sample for n-step replay)
+        :param alpha_prime_factor: ``alpha' / alpha`` for this ``train()`` call
+        :param n_ratio_samples: ``K`` (1 when ``beta = 0``: the ratio is not used)
+        :param actor_params: the actor's parameters, the only ones the actor loss updates
+        :param stats: logged values, appended as tensors
+        """
+        # `log_std` may have changed between two gradient steps
+        if self.use_sde:
+            self.actor.reset_noise()
+
+        # a_1 ~ pi(.|s), reparameterised
+        actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
+        log_prob = log_prob.reshape(-1, 1)
+        # Keep pi(.|s): the next-state call below replaces the actor's distribution.
+        gaussian_pi = self.actor.action_dist.distribution
+        stats["policy_std"].append(gaussian_pi.stddev.detach().mean())
+
+        # Temperature alpha: unchanged from SAC
+        ent_coef_loss = None
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            ent_coef = th.exp(self.log_ent_coef.detach())
+            assert isinstance(self.target_entropy, float)
+            ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+            stats["ent_coef_loss"].append(ent_coef_loss.detach())
+        else:
+            ent_coef = self.ent_coef_tensor
+        stats["ent_coef"].append(ent_coef)
+
+        if ent_coef_loss is not None and self.ent_coef_optimizer is not None:
+            self.ent_coef_optimizer.zero_grad()
+            ent_coef_loss.backward()
+            self.ent_coef_optimizer.step()
+
+        alpha_prime = ent_coef * alpha_prime_factor
+        stats["alpha_prime"].append(alpha_prime)
+
+        with th.no_grad():
+            next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
+            next_q_values = _q_values(self.critic_target, replay_data.next_observations, next_actions)
+            next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
+            # Eq. (17): the entropy term of the target uses alpha', not alpha
+            next_q_values = next_q_values - alpha_prime * next_log_prob.reshape(-1, 1)
+            target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+
+        # Eq. (18), summed over the critics
+        current_q_values = self.critic(replay_data.observations, replay_data.actions)
+        critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
+        assert isinstance(critic_loss, th.Tensor)
+        stats["critic_loss"].append(critic_loss.detach())
+
+        self.critic.optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic.optimizer.step()
+
+        # Eq. (15)/(16), multiplied through by alpha: alpha * log pi - beta * alpha * w * log pi - Qmin
+        if n_ratio_samples > 1:
+            min_qf_pi, ratio, clip_fraction = self._actor_q_and_ratio(
+                replay_data.observations, actions_pi, log_prob, gaussian_pi, ent_coef
+            )
+        else:
+            q_values_pi = _q_values(self.critic, replay_data.observations, actions_pi)
+            min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
+            # K = 1: the self-normalised ratio is exactly 1
+            ratio, clip_fraction = th.ones_like(min_qf_pi), th.zeros((), device=self.device)
+        stats["q_mean"].append(min_qf_pi.detach().mean())
+        if self.beta > 0:
+            stats["ratio_mean"].append(ratio.mean())
+            stats["ratio_clip_fraction"].append(clip_fraction)
+            log_prob_weight = ent_coef * (1 - self.beta * ratio)
+        else:
+            log_prob_weight = ent_coef
+        actor_loss = (log_prob_weight * log_prob - min_qf_pi).mean()
+        stats["actor_loss"].append(actor_loss.detach())
+
+        self.actor.optimizer.zero_grad()
+        # The critic is frozen in this pass (spec section 2): only the actor's gradients are computed.
+        actor_loss.backward(inputs=actor_params)
+        self.actor.optimizer.step()
 
     def _actor_q_and_ratio(
         self,
@@ -407,7 +452,7 @@ class MeSO(SAC):
         min_q_pi = _q_values(self.critic, observations, actions_pi).min(dim=1, keepdim=True).values
         with th.no_grad():
             gaussian_extra = gaussian_pi.sample((n_extra,))
-            log_prob_extra = _squashed_log_prob(gaussian_pi, gaussian_extra)
+            log_prob_extra = squashed_log_prob(gaussian_pi, gaussian_extra)
             actions_extra = th.tanh(gaussian_extra).reshape(-1, action_dim)
             q_extra = _q_values(self.critic, _repeat_obs(observations, n_extra), actions_extra).min(dim=1).values
             min_q = th.cat([min_q_pi.reshape(1, -1), q_extra.reshape(n_extra, batch_size)], dim=0)
