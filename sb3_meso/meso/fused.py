@@ -80,18 +80,26 @@ class FusedMlpUpdate:
             param.grad = th.empty_like(param)
         return param.grad
 
-    def _actor_forward(self, actor: nn.Module, features: th.Tensor) -> tuple[list[th.Tensor], th.Tensor, th.Tensor]:
+    def _actor_forward(
+        self, actor: nn.Module, features: th.Tensor, head_weight: th.Tensor, head_bias: th.Tensor
+    ) -> tuple[list[th.Tensor], th.Tensor, th.Tensor]:
         """Hidden activations ``[features, h_1, ..., h_L]``, the Gaussian's mean and its unclamped log std."""
         activations = [features]
         for depth, linear in enumerate(actor.latent_pi[::2]):
             out = self._buffer(f"actor_{depth}", features.shape[0], linear.out_features, like=features)
             activations.append(th.addmm(linear.bias, activations[-1], linear.weight.T, out=out).relu_())
-        latent = activations[-1]
-        return (
-            activations,
-            th.addmm(actor.mu.bias, latent, actor.mu.weight.T),
-            th.addmm(actor.log_std.bias, latent, actor.log_std.weight.T),
-        )
+        # Both heads (mu, log_std) in one product
+        mean, log_std = th.addmm(head_bias, activations[-1], head_weight.T).chunk(2, dim=1)
+        return activations, mean, log_std
+
+    def _ensemble_linear(self, layer: EnsembleLinear, inputs: th.Tensor, out: th.Tensor) -> th.Tensor:
+        """``inputs @ W + b`` per member into ``out``; one matrix-vector product per member for a single output."""
+        if layer.weight.shape[2] > 1:
+            return th.baddbmm(layer.bias, inputs, layer.weight, out=out)
+        # A batched product with one output column is slower than the members' matrix-vector products.
+        for member in range(layer.weight.shape[0]):
+            th.addmv(layer.bias[member, 0], inputs[member], layer.weight[member, :, 0], out=out[member, :, 0])
+        return out
 
     def _critic_forward(
         self, critic: EnsembleContinuousCritic, q_input: th.Tensor, name: str
@@ -100,11 +108,12 @@ class FusedMlpUpdate:
         layers = list(critic.q_networks[::2])
         hidden = q_input.expand(critic.n_critics, *q_input.shape)
         activations = []
-        for depth, layer in enumerate(layers[:-1]):
+        for depth, layer in enumerate(layers):
             out = self._buffer(f"{name}_{depth}", critic.n_critics, q_input.shape[0], layer.weight.shape[2], like=q_input)
-            hidden = th.baddbmm(layer.bias, hidden, layer.weight, out=out).relu_()
-            activations.append(hidden)
-        return activations, th.baddbmm(layers[-1].bias, hidden, layers[-1].weight)
+            hidden = self._ensemble_linear(layer, hidden, out)
+            if depth < len(layers) - 1:
+                activations.append(hidden.relu_())
+        return activations, hidden
 
     def _critic_backward(
         self,
@@ -122,21 +131,33 @@ class FusedMlpUpdate:
         grad = grad_q
         for depth in range(len(layers) - 1, -1, -1):
             layer = layers[depth]
+            single_output = layer.weight.shape[2] == 1
             if weight_grads:
                 layer_input = activations[depth - 1] if depth > 0 else q_input.expand(critic.n_critics, *q_input.shape)
-                th.bmm(layer_input.transpose(1, 2), grad, out=self._grad(layer.weight))
+                weight_grad = self._grad(layer.weight)
+                if single_output:
+                    for member in range(critic.n_critics):
+                        th.mv(layer_input[member].T, grad[member, :, 0], out=weight_grad[member, :, 0])
+                else:
+                    th.bmm(layer_input.transpose(1, 2), grad, out=weight_grad)
                 th.sum(grad, dim=1, keepdim=True, out=self._grad(layer.bias))
             if depth > 0:
-                grad_hidden = th.bmm(
-                    grad,
-                    layer.weight.transpose(1, 2),
-                    out=self._buffer(f"critic_grad_{depth}", *activations[depth - 1].shape, like=grad),
-                )
+                grad_hidden = self._buffer(f"critic_grad_{depth}", *activations[depth - 1].shape, like=grad)
+                # dx = dz W^T; with a single output column that is an outer product, i.e. a broadcast product
+                if single_output:
+                    th.mul(grad, layer.weight.transpose(1, 2), out=grad_hidden)
+                else:
+                    th.bmm(grad, layer.weight.transpose(1, 2), out=grad_hidden)
                 grad = _relu_backward(grad_hidden, activations[depth - 1], 0, grad_input=grad_hidden)
         return grad
 
     def _actor_backward(
-        self, actor: nn.Module, activations: list[th.Tensor], grad_mean: th.Tensor, grad_log_std: th.Tensor
+        self,
+        actor: nn.Module,
+        activations: list[th.Tensor],
+        head_weight: th.Tensor,
+        grad_mean: th.Tensor,
+        grad_log_std: th.Tensor,
     ) -> None:
         """Backward pass of ``_actor_forward`` (rows of ``activations`` matching the gradients), into ``.grad``."""
         latent = activations[-1]
@@ -146,8 +167,8 @@ class FusedMlpUpdate:
         linears = list(actor.latent_pi[::2])
         if not linears:
             return
-        grad = th.mm(grad_mean, actor.mu.weight, out=self._buffer("actor_grad_head", *latent.shape, like=latent))
-        grad.addmm_(grad_log_std, actor.log_std.weight)
+        grad_head = th.cat([grad_mean, grad_log_std], dim=1)
+        grad = th.mm(grad_head, head_weight, out=self._buffer("actor_grad_head", *latent.shape, like=latent))
         for depth in range(len(linears) - 1, -1, -1):
             grad = _relu_backward(grad, activations[depth + 1], 0, grad_input=grad)
             th.mm(grad.T, activations[depth], out=self._grad(linears[depth].weight))
@@ -177,10 +198,14 @@ class FusedMlpUpdate:
         next_obs = actor.extract_features(replay_data.next_observations, actor.features_extractor)
 
         # One actor pass over s and s' (same weights): a_1 ~ pi(.|s) and a' ~ pi(.|s'), reparameterised.
-        activations, mean, log_std_raw = self._actor_forward(actor, th.cat([obs, next_obs]))
+        head_weight = th.cat([actor.mu.weight, actor.log_std.weight])
+        head_bias = th.cat([actor.mu.bias, actor.log_std.bias])
+        activations, mean, log_std_raw = self._actor_forward(actor, th.cat([obs, next_obs]), head_weight, head_bias)
         std = log_std_raw.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
         # Drawn in the autograd step's order (pi(.|s), then pi(.|s')), as torch.distributions draws them.
-        noise = th.cat([th.empty_like(obs_mean).normal_() for obs_mean in mean.split(batch_size)])
+        noise = self._buffer("noise", *mean.shape, like=mean)
+        noise[:batch_size].normal_()
+        noise[batch_size:].normal_()
         gaussian_actions = mean + noise * std
         actions = th.tanh(gaussian_actions)
         log_prob_all = squashed_log_prob(Normal(mean, std, validate_args=False), gaussian_actions)
@@ -256,5 +281,5 @@ class FusedMlpUpdate:
         log_std_pi = log_std_raw[:batch_size]
         in_clamp_range = (log_std_pi >= LOG_STD_MIN) & (log_std_pi <= LOG_STD_MAX)
         grad_log_std = (grad_u * noise[:batch_size] * std_pi - grad_log_prob) * in_clamp_range
-        self._actor_backward(actor, [a[:batch_size] for a in activations], grad_u, grad_log_std)
+        self._actor_backward(actor, [a[:batch_size] for a in activations], head_weight, grad_u, grad_log_std)
         actor.optimizer.step()
