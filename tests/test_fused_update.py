@@ -5,35 +5,20 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.envs import SimpleMultiObsEnv
-from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from test_meso import RecordingLogger, make_fixed_batch
 
 from sb3_meso import MeSO
 from sb3_meso.meso.fused import fused_update_unsupported
 
 
-class RecordingLogger(Logger):
-    def __init__(self) -> None:
-        super().__init__(folder=None, output_formats=[])
-        self.history: dict[str, list[float]] = {}
-
-    def record(self, key, value, exclude=None):
-        self.history.setdefault(key, []).append(value)
-        super().record(key, value, exclude)
-
-
 def fixed_batch(env_id: str, batch_size: int, n_step: bool) -> ReplayBufferSamples:
     env = gym.make(env_id)
-    obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    gen = th.Generator().manual_seed(5)
-    return ReplayBufferSamples(
-        observations=th.randn(batch_size, obs_dim, generator=gen),
-        actions=th.rand(batch_size, action_dim, generator=gen) * 2 - 1,
-        next_observations=th.randn(batch_size, obs_dim, generator=gen),
-        dones=(th.rand(batch_size, 1, generator=gen) < 0.2).float(),
-        rewards=th.randn(batch_size, 1, generator=gen),
-        discounts=(0.99 ** th.randint(1, 4, (batch_size, 1), generator=gen)).float() if n_step else None,
-    )
+    batch = make_fixed_batch(env.observation_space.shape[0], env.action_space.shape[0], batch_size)
+    if not n_step:
+        return batch
+    # n-step replay: a per-sample discount gamma ** n
+    return batch._replace(discounts=0.99 ** th.randint(1, 4, (batch_size, 1), generator=th.Generator().manual_seed(5)))
 
 
 def train_both(monkeypatch, env_id="Pendulum-v1", n_step=False, gradient_steps=3, **kwargs):

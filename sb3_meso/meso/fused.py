@@ -248,19 +248,13 @@ class FusedMlpUpdate:
         min_q, argmin_q = q_values_pi.min(dim=0)
         min_qf_pi = min_q[:batch_size]
         stats["q_mean"].append(min_qf_pi.mean())
+        ratio, clip_fraction = None, None
         if n_extra > 0:
             log_prob_extra = squashed_log_prob(Normal(mean_pi, std_pi, validate_args=False), gaussian_extra)
             ratio, clip_fraction = model._importance_ratio(
                 th.cat([log_prob.reshape(1, -1), log_prob_extra]), min_q.reshape(n_ratio_samples, batch_size), ent_coef
             )
-        else:
-            ratio, clip_fraction = th.ones_like(min_qf_pi), th.zeros((), device=min_q.device)
-        if model.beta > 0:
-            stats["ratio_mean"].append(ratio.mean())
-            stats["ratio_clip_fraction"].append(clip_fraction)
-            log_prob_weight = ent_coef * (1 - model.beta * ratio)
-        else:
-            log_prob_weight = ent_coef
+        log_prob_weight = model._log_prob_weight(ent_coef, ratio, clip_fraction, stats)
         # Eq. (15)/(16), multiplied through by alpha: mean(alpha (1 - beta w) log pi(a_1|s) - Qmin(s, a_1))
         stats["actor_loss"].append((log_prob_weight * log_prob - min_qf_pi).mean())
 

@@ -415,15 +415,9 @@ class MeSO(SAC):
         else:
             q_values_pi = _q_values(self.critic, replay_data.observations, actions_pi)
             min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
-            # K = 1: the self-normalised ratio is exactly 1
-            ratio, clip_fraction = th.ones_like(min_qf_pi), th.zeros((), device=self.device)
+            ratio, clip_fraction = None, None
         stats["q_mean"].append(min_qf_pi.detach().mean())
-        if self.beta > 0:
-            stats["ratio_mean"].append(ratio.mean())
-            stats["ratio_clip_fraction"].append(clip_fraction)
-            log_prob_weight = ent_coef * (1 - self.beta * ratio)
-        else:
-            log_prob_weight = ent_coef
+        log_prob_weight = self._log_prob_weight(ent_coef, ratio, clip_fraction, stats)
         actor_loss = (log_prob_weight * log_prob - min_qf_pi).mean()
         stats["actor_loss"].append(actor_loss.detach())
 
@@ -431,6 +425,30 @@ class MeSO(SAC):
         # The critic is frozen in this pass (spec section 2): only the actor's gradients are computed.
         actor_loss.backward(inputs=actor_params)
         self.actor.optimizer.step()
+
+    def _log_prob_weight(
+        self,
+        ent_coef: th.Tensor,
+        ratio: th.Tensor | None,
+        clip_fraction: th.Tensor | None,
+        stats: dict[str, list[th.Tensor]],
+    ) -> th.Tensor:
+        """
+        ``alpha * (1 - beta * w)``, the weight of ``log pi(a_1|s)`` in the actor loss (Eq. 16 multiplied by
+        ``alpha``), and the ratio's logged values.
+
+        :param ent_coef: the temperature ``alpha``
+        :param ratio: the clipped ratio ``w``, shape ``(batch, 1)``, or ``None`` for ``K = 1``, where it is exactly 1
+        :param clip_fraction: the fraction of clipped ratios (``None`` with ``ratio``)
+        :param stats: logged values, appended as tensors
+        """
+        if self.beta == 0:
+            return ent_coef
+        if ratio is None or clip_fraction is None:
+            ratio, clip_fraction = th.ones((), device=ent_coef.device), th.zeros((), device=ent_coef.device)
+        stats["ratio_mean"].append(ratio.mean())
+        stats["ratio_clip_fraction"].append(clip_fraction)
+        return ent_coef * (1 - self.beta * ratio)
 
     def _actor_q_and_ratio(
         self,
