@@ -1,9 +1,9 @@
 """
 MeSO's gradient step for MLP policies with the networks' gradients written out in closed form.
 
-Autograd records a graph and allocates every intermediate anew at each step. For the small MLPs of
-continuous control, the fresh allocations cost page faults, and the memory is cold in the cache
-(``docs/performance.md`` has the profile). ``FusedMlpUpdate`` computes the same losses and gradients as
+Autograd records a graph and allocates every intermediate anew at each step; for the small MLPs of continuous
+control, that bookkeeping and the ~100 separate kernels around the matrix products are a large share of the
+step (``docs/performance.md`` has the profile). ``FusedMlpUpdate`` computes the same losses and gradients as
 ``MeSO._gradient_step`` for the common policy: ``MlpPolicy`` with ReLU layers, the ensemble critic, and a
 squashed Gaussian without gSDE. It uses explicit matrix products into buffers that are reused from step to
 step, and batches what shares weights: one actor pass over ``s`` and ``s'``, and one critic pass over
