@@ -85,7 +85,7 @@ class FusedMlpUpdate:
     ) -> tuple[list[th.Tensor], th.Tensor, th.Tensor]:
         """Hidden activations ``[features, h_1, ..., h_L]``, the Gaussian's mean and its unclamped log std."""
         activations = [features]
-        for depth, linear in enumerate(actor.latent_pi[::2]):
+        for depth, linear in enumerate(list(actor.latent_pi)[::2]):
             out = self._buffer(f"actor_{depth}", features.shape[0], linear.out_features, like=features)
             activations.append(th.addmm(linear.bias, activations[-1], linear.weight.T, out=out).relu_())
         # Both heads (mu, log_std) in one product
@@ -105,7 +105,7 @@ class FusedMlpUpdate:
         self, critic: EnsembleContinuousCritic, q_input: th.Tensor, name: str
     ) -> tuple[list[th.Tensor], th.Tensor]:
         """Hidden activations ``[h_1, ..., h_L]`` (each ``(n_critics, batch, width)``) and Q, ``(n_critics, batch, 1)``."""
-        layers = list(critic.q_networks[::2])
+        layers = list(critic.q_networks)[::2]
         hidden = q_input.expand(critic.n_critics, *q_input.shape)
         activations = []
         for depth, layer in enumerate(layers):
@@ -127,7 +127,7 @@ class FusedMlpUpdate:
         Backward pass of ``_critic_forward`` from ``dL/dQ`` (``(n_critics, batch, 1)``). With ``weight_grads``, the
         parameters' gradients are written to their ``.grad``. Returns ``dL/dz`` of the first layer.
         """
-        layers = list(critic.q_networks[::2])
+        layers = list(critic.q_networks)[::2]
         grad = grad_q
         for depth in range(len(layers) - 1, -1, -1):
             layer = layers[depth]
@@ -164,7 +164,7 @@ class FusedMlpUpdate:
         for head, grad in ((actor.mu, grad_mean), (actor.log_std, grad_log_std)):
             th.mm(grad.T, latent, out=self._grad(head.weight))
             th.sum(grad, dim=0, out=self._grad(head.bias))
-        linears = list(actor.latent_pi[::2])
+        linears = list(actor.latent_pi)[::2]
         if not linears:
             return
         grad_head = th.cat([grad_mean, grad_log_std], dim=1)
