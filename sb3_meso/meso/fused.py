@@ -189,8 +189,8 @@ class FusedMlpUpdate:
         stats: dict[str, list[th.Tensor]],
     ) -> None:
         """
-        The update of ``MeSO._gradient_step`` (same order of random draws and optimizer steps), then the
-        optimizers' steps. Logged values are appended to ``stats`` as tensors.
+        The update of ``MeSO._gradient_step``, with the same random draws and optimizer steps in the same
+        order. Logged values are appended to ``stats`` as tensors.
         """
         actor, critic = model.actor, model.critic
         batch_size = replay_data.rewards.shape[0]
