@@ -14,6 +14,7 @@ import platform
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -26,37 +27,14 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 import sb3_meso
 from sb3_meso import MeSO
 
-VARIANTS: dict[str, Callable[[gym.spaces.Space, gym.spaces.Space], OffPolicyAlgorithm]] = {}
-
-
-def variant(name: str):
-    def register(factory):
-        VARIANTS[name] = factory
-        return factory
-
-    return register
-
-
-@variant("SB3 SAC")
-def _sac(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
-    return SAC("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0)
-
-
-@variant("MeSO (SB3 layout)")
-def _meso_sb3_layout(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
-    policy_kwargs = dict(ensemble_critic=False)
-    return MeSO("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0, policy_kwargs=policy_kwargs)
-
-
-@variant("MeSO (ensemble, autograd)")
-def _meso_ensemble_autograd(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
-    return MeSO("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0, fused_update=False)
-
-
-@variant("MeSO (fast path)")
-def _meso_fast(env: gym.Env, batch_size: int) -> OffPolicyAlgorithm:
+# Each variant: its algorithm class and the keyword arguments that set it apart.
+VARIANTS: dict[str, tuple[type[OffPolicyAlgorithm], dict[str, Any]]] = {
+    "SB3 SAC": (SAC, {}),
+    "MeSO (SB3 layout)": (MeSO, {"policy_kwargs": {"ensemble_critic": False}}),
+    "MeSO (ensemble, autograd)": (MeSO, {"fused_update": False}),
     # The default: ensemble critic and the fused (closed-form gradient) update
-    return MeSO("MlpPolicy", env, batch_size=batch_size, buffer_size=20_000, device="cpu", seed=0)
+    "MeSO (fast path)": (MeSO, {}),
+}
 
 
 def cpu_name() -> str:
@@ -82,9 +60,22 @@ def fill_buffer(model: OffPolicyAlgorithm, n_transitions: int) -> None:
     buffer.pos = n_transitions
 
 
-def prepare(name: str, env_id: str, batch_size: int) -> OffPolicyAlgorithm:
-    env = gym.make(env_id)
-    model = VARIANTS[name](env, batch_size)
+def prepare(name: str, env_id: str, batch_size: int, net_arch: list[int] | None = None) -> OffPolicyAlgorithm:
+    algo_class, kwargs = VARIANTS[name]
+    kwargs = dict(kwargs)
+    policy_kwargs = dict(kwargs.pop("policy_kwargs", {}))
+    if net_arch is not None:
+        policy_kwargs["net_arch"] = net_arch
+    model = algo_class(
+        "MlpPolicy",
+        gym.make(env_id),
+        batch_size=batch_size,
+        buffer_size=20_000,
+        device="cpu",
+        seed=0,
+        policy_kwargs=policy_kwargs,
+        **kwargs,
+    )
     fill_buffer(model, 10_000)
     model.set_logger(Logger(folder=None, output_formats=[]))
     model._current_progress_remaining = 0.5
@@ -103,9 +94,15 @@ def time_steps(model: OffPolicyAlgorithm, n_steps: int, clock: Callable[[], floa
 
 
 def benchmark(
-    env_id: str, batch_size: int, n_steps: int, n_rounds: int, n_warmup: int, clock: str = "wall"
+    env_id: str,
+    batch_size: int,
+    n_steps: int,
+    n_rounds: int,
+    n_warmup: int,
+    clock: str = "wall",
+    net_arch: list[int] | None = None,
 ) -> dict[str, float]:
-    models = {name: prepare(name, env_id, batch_size) for name in VARIANTS}
+    models = {name: prepare(name, env_id, batch_size, net_arch) for name in VARIANTS}
     for model in models.values():
         time_steps(model, n_warmup)
     rounds: dict[str, list[float]] = {name: [] for name in models}
@@ -115,13 +112,15 @@ def benchmark(
     return {name: statistics.median(times) for name, times in rounds.items()}
 
 
-def profile(env_id: str, batch_size: int, n_steps: int, n_warmup: int, row_limit: int = 20) -> None:
+def profile(
+    env_id: str, batch_size: int, n_steps: int, n_warmup: int, net_arch: list[int] | None = None, row_limit: int = 20
+) -> None:
     """Print where one variant's gradient step spends its time (torch profiler, operators by self CPU time)."""
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
     for name in ("SB3 SAC", "MeSO (fast path)"):
-        model = prepare(name, env_id, batch_size)
+        model = prepare(name, env_id, batch_size, net_arch)
         time_steps(model, n_warmup)
         with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
             time_steps(model, n_steps)
@@ -144,6 +143,13 @@ def main(argv: list[str] | None = None) -> None:
         help="wall: elapsed time (the figure to report); cpu: this thread's CPU time (steadier on a loaded machine)",
     )
     parser.add_argument("--profile", action="store_true", help="also print a torch-profiler table per variant")
+    parser.add_argument(
+        "--net-arch",
+        nargs="+",
+        type=int,
+        help="hidden layer sizes of every network (default: SAC's 256 256); e.g. '--net-arch 8 8 --batch-sizes 8' "
+        "makes the kernels nearly free, so the figure is the per-operator overhead of a step",
+    )
     args = parser.parse_args(argv)
 
     th.set_num_threads(args.threads)
@@ -153,19 +159,19 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(
         f"{args.rounds} rounds x {args.steps} steps after {args.warmup} warm-up steps; "
-        f"median {args.clock}-clock ms per gradient step"
+        f"median {args.clock}-clock ms per gradient step; hidden layers {args.net_arch or [256, 256]}"
     )
     header = f"{'env':<16} {'batch':>5}  {'variant':<26} {'ms/step':>8}  {'/ SB3 SAC':>9}"
     print(header)
     print("-" * len(header))
     for env_id in args.envs:
         for batch_size in args.batch_sizes:
-            times = benchmark(env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock)
+            times = benchmark(env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock, args.net_arch)
             baseline = times["SB3 SAC"]
             for name, ms in times.items():
                 print(f"{env_id:<16} {batch_size:>5}  {name:<26} {ms:>8.2f}  {ms / baseline:>9.3f}")
             if args.profile:
-                profile(env_id, batch_size, args.steps, args.warmup)
+                profile(env_id, batch_size, args.steps, args.warmup, args.net_arch)
 
 
 if __name__ == "__main__":
