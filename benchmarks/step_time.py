@@ -30,10 +30,12 @@ from sb3_meso import MeSO
 # Each variant: its algorithm class and the keyword arguments that set it apart.
 VARIANTS: dict[str, tuple[type[OffPolicyAlgorithm], dict[str, Any]]] = {
     "SB3 SAC": (SAC, {}),
-    "MeSO (SB3 layout)": (MeSO, {"policy_kwargs": {"ensemble_critic": False}}),
-    "MeSO (ensemble, autograd)": (MeSO, {"fused_update": False}),
-    # The default: ensemble critic and the fused (closed-form gradient) update
-    "MeSO (fast path)": (MeSO, {}),
+    "MeSO (SB3 layout, eager)": (MeSO, {"policy_kwargs": {"ensemble_critic": False}, "compile_update": False}),
+    "MeSO (ensemble, eager)": (MeSO, {"compile_update": False}),
+    # The default: ensemble critic, losses through torch.compile
+    "MeSO (ensemble, compiled)": (MeSO, {"compile_update": True}),
+    # Opt-in: the same, with the matrix products in bf16 (AMX)
+    "MeSO (compiled, bf16)": (MeSO, {"compile_update": True, "bf16_matmul": True}),
 }
 
 
@@ -101,15 +103,18 @@ def benchmark(
     n_warmup: int,
     clock: str = "wall",
     net_arch: list[int] | None = None,
-) -> dict[str, float]:
+) -> tuple[dict[str, float], dict[str, float]]:
+    """:return: the median ms per step of each variant, and the seconds its first step took (compilation included)"""
     models = {name: prepare(name, env_id, batch_size, net_arch) for name in VARIANTS}
-    for model in models.values():
+    first_step_s = {}
+    for name, model in models.items():
+        first_step_s[name] = time_steps(model, 1) / 1000
         time_steps(model, n_warmup)
     rounds: dict[str, list[float]] = {name: [] for name in models}
     for _ in range(n_rounds):
         for name, model in models.items():
             rounds[name].append(time_steps(model, n_steps, CLOCKS[clock]))
-    return {name: statistics.median(times) for name, times in rounds.items()}
+    return {name: statistics.median(times) for name, times in rounds.items()}, first_step_s
 
 
 def profile(
@@ -119,7 +124,7 @@ def profile(
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
-    for name in ("SB3 SAC", "MeSO (fast path)"):
+    for name in ("SB3 SAC", "MeSO (ensemble, compiled)"):
         model = prepare(name, env_id, batch_size, net_arch)
         time_steps(model, n_warmup)
         with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -161,15 +166,19 @@ def main(argv: list[str] | None = None) -> None:
         f"{args.rounds} rounds x {args.steps} steps after {args.warmup} warm-up steps; "
         f"median {args.clock}-clock ms per gradient step; hidden layers {args.net_arch or [256, 256]}"
     )
-    header = f"{'env':<16} {'batch':>5}  {'variant':<26} {'ms/step':>8}  {'/ SB3 SAC':>9}"
+    header = f"{'env':<16} {'batch':>5}  {'variant':<26} {'ms/step':>8}  {'/ SB3 SAC':>9}  {'first step s':>12}"
     print(header)
     print("-" * len(header))
     for env_id in args.envs:
         for batch_size in args.batch_sizes:
-            times = benchmark(env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock, args.net_arch)
+            times, first_step_s = benchmark(
+                env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock, args.net_arch
+            )
             baseline = times["SB3 SAC"]
             for name, ms in times.items():
-                print(f"{env_id:<16} {batch_size:>5}  {name:<26} {ms:>8.2f}  {ms / baseline:>9.3f}")
+                print(
+                    f"{env_id:<16} {batch_size:>5}  {name:<26} {ms:>8.2f}  {ms / baseline:>9.3f}  {first_step_s[name]:>12.2f}"
+                )
             if args.profile:
                 profile(env_id, batch_size, args.steps, args.warmup, args.net_arch)
 

@@ -13,6 +13,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_meso import MeSO
+from sb3_meso.meso.objective import forward_kl_log_prob, importance_ratio
 
 # The SB3-layout critic: MeSO reproduces SAC bit for bit on it.
 SAC_EQUIVALENT = dict(beta=0.0, alpha_prime_weight=1.0, alpha_prime_schedule="constant")
@@ -42,12 +43,14 @@ def assert_same_parameters(model_a, model_b) -> None:
                 assert th.equal(tensor, other), f"{name}.{key} differs"
 
 
+@pytest.mark.parametrize("forward_kl_gradient", ["score", "pathwise"])
 @pytest.mark.parametrize("use_sde", [False, True])
-def test_sac_equivalence_bitwise(use_sde):
+def test_sac_equivalence_bitwise(use_sde, forward_kl_gradient):
     kwargs = dict(learning_starts=100, batch_size=64, use_sde=use_sde, seed=3)
     sac = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[32, 32]), **kwargs).learn(400)
     meso_kwargs = dict(policy_kwargs=dict(net_arch=[32, 32], **SB3_LAYOUT), **kwargs)
-    meso = MeSO("MlpPolicy", "Pendulum-v1", **SAC_EQUIVALENT, **meso_kwargs).learn(400)
+    meso = MeSO("MlpPolicy", "Pendulum-v1", forward_kl_gradient=forward_kl_gradient, **SAC_EQUIVALENT, **meso_kwargs)
+    meso.learn(400)
     assert meso._n_updates == sac._n_updates == 300
     assert_same_parameters(meso, sac)
     assert th.equal(meso.log_ent_coef, sac.log_ent_coef)
@@ -103,8 +106,9 @@ def replay_draws(seed: int, batch: int, action_dim: int, n_ratio_samples: int) -
     return first, next_state, extra
 
 
-# (ensemble_critic, fused_update) of the three gradient steps MeSO has
-UPDATES = {"sb3_layout": (False, False), "ensemble_autograd": (True, False), "fused": (True, True)}
+# The critic layouts the eager gradient step runs on (the compiled step is checked against it in
+# test_compiled_update.py)
+UPDATES = {"sb3_layout": False, "ensemble": True}
 
 
 def make_fixed_batch(obs_dim: int, action_dim: int, batch: int) -> ReplayBufferSamples:
@@ -118,9 +122,10 @@ def make_fixed_batch(obs_dim: int, action_dim: int, batch: int) -> ReplayBufferS
     )
 
 
+@pytest.mark.parametrize("forward_kl_gradient", ["score", "pathwise"])
 @pytest.mark.parametrize("update", list(UPDATES))
 @pytest.mark.parametrize("n_ratio_samples", [2, 4])
-def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update):
+def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update, forward_kl_gradient):
     beta, weight, alpha, gamma, lr = 0.7, 3.0, 0.3, 0.97, 1e-3
     model = MeSO(
         "MlpPolicy",
@@ -133,11 +138,10 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update):
         gamma=gamma,
         learning_rate=lr,
         ratio_clip=(0.9, 1.1),
-        policy_kwargs=dict(net_arch=[8, 8], ensemble_critic=UPDATES[update][0]),
-        fused_update=UPDATES[update][1],
+        policy_kwargs=dict(net_arch=[8, 8], ensemble_critic=UPDATES[update]),
+        forward_kl_gradient=forward_kl_gradient,
         seed=0,
     )
-    assert model.uses_fused_update is UPDATES[update][1]
     logger = RecordingLogger()
     model.set_logger(logger)
     model._current_progress_remaining = 0.4
@@ -194,16 +198,30 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update):
     assert history["q_mean"][0] == pytest.approx(qs[0].mean().item(), rel=1e-5)
     assert history["policy_std"][0] == pytest.approx(std.mean().item(), rel=1e-5)
 
-    # The actor's gradient: full reparameterised gradient of log pi and Qmin, ratio detached (Eq. 16).
+    # The actor's gradient (Eq. 16), ratio detached: SAC's terms through the reparameterised action; the
+    # forward-KL term at the fixed sample ("score": only mean and std move) or through the action ("pathwise").
     leaves = {k: v.clone().requires_grad_(True) for k, v in actor_before.items()}
     mean_g, std_g = actor_params(leaves, batch.observations)
     g1_g = mean_g + std_g * noise_first
     log_pi_g = squashed_log_prob(g1_g, mean_g, std_g)
     q_g = q_min(critic_after, batch.observations, th.tanh(g1_g)).squeeze(-1)
-    hand_loss = (alpha * (1 - beta * ratio.detach()) * log_pi_g - q_g).mean()
+    log_pi_forward_kl = squashed_log_prob(g1_g.detach(), mean_g, std_g) if forward_kl_gradient == "score" else log_pi_g
+    hand_loss = (alpha * log_pi_g - q_g - beta * alpha * ratio.detach() * log_pi_forward_kl).mean()
     hand_loss.backward()
     for name, param in model.actor.named_parameters():
         assert th.allclose(param.grad, leaves[name].grad, rtol=1e-4, atol=1e-6), name
+    # The two readings differ in the gradient: the other reading's hand gradient must not match.
+    other_leaves = {k: v.clone().requires_grad_(True) for k, v in actor_before.items()}
+    mean_o, std_o = actor_params(other_leaves, batch.observations)
+    g1_o = mean_o + std_o * noise_first
+    log_pi_o = squashed_log_prob(g1_o, mean_o, std_o)
+    other_forward_kl = log_pi_o if forward_kl_gradient == "score" else squashed_log_prob(g1_o.detach(), mean_o, std_o)
+    q_o = q_min(critic_after, batch.observations, th.tanh(g1_o)).squeeze(-1)
+    (alpha * log_pi_o - q_o - beta * alpha * ratio.detach() * other_forward_kl).mean().backward()
+    assert not all(
+        th.allclose(param.grad, other_leaves[name].grad, rtol=1e-4, atol=1e-6)
+        for name, param in model.actor.named_parameters()
+    )
     # The critic took no gradient from the actor loss: its grads are the critic loss's alone.
     critic_leaves = {k: v.clone().requires_grad_(True) for k, v in critic_before.items()}
     hand_critic_loss = 0.5 * sum(((mlp_forward(q_buffer, critic_layers(critic_leaves, j)) - y) ** 2).mean() for j in (0, 1))
@@ -213,24 +231,79 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update):
 
 
 def test_ratio_within_clip_bounds_and_self_normalised():
-    model = MeSO("MlpPolicy", "Pendulum-v1", ratio_clip=(0.5, 3.0), n_ratio_samples=5, policy_kwargs=dict(net_arch=[8]))
+    clip = (0.5, 3.0)
     gen = th.Generator().manual_seed(0)
     log_probs = th.randn(5, 1000, generator=gen)
     q_values = th.randn(5, 1000, generator=gen)
-    ratio, clip_fraction = model._importance_ratio(log_probs, q_values, th.tensor(1.0))
-    extreme, _ = model._importance_ratio(log_probs * 100, q_values * 1e4, th.tensor(1e-3))
+    ratio, clip_fraction = importance_ratio(log_probs, q_values, th.tensor(1.0), clip)
+    extreme, _ = importance_ratio(log_probs * 100, q_values * 1e4, th.tensor(1e-3), clip)
     assert th.all(extreme >= 0.5) and th.all(extreme <= 3.0) and th.isfinite(extreme).all()
     assert ratio.shape == (1000, 1)
     assert th.all(ratio >= 0.5) and th.all(ratio <= 3.0)
     assert 0 < clip_fraction.item() < 1
     # Equal logits for all K samples: w = 1 exactly (the log Z estimate is exact).
-    ratio, clip_fraction = model._importance_ratio(th.zeros(5, 3), th.ones(5, 3), th.tensor(0.5))
+    ratio, clip_fraction = importance_ratio(th.zeros(5, 3), th.ones(5, 3), th.tensor(0.5), clip)
     assert th.allclose(ratio, th.ones(3, 1)) and clip_fraction.item() == 0
     # Hand value: K=5, l = (0, log 2, 0, 0, 0) -> w = 1 / mean(1, 2, 1, 1, 1) = 5/6, inside (0.5, 3).
     logits = th.tensor([[0.0], [math.log(2)], [0.0], [0.0], [0.0]])
     # log pi is -logits here, so l_k = logits: w = exp(0) / (6/5) = 5/6
-    ratio, _ = model._importance_ratio(-logits, th.zeros(5, 1), th.tensor(1.0))
+    ratio, _ = importance_ratio(-logits, th.zeros(5, 1), th.tensor(1.0), clip)
     assert ratio.item() == pytest.approx(5 / 6, rel=1e-6)
+
+
+# --- the forward-KL term's two readings -------------------------------------------------------------------
+
+
+def gaussian_sample(batch: int = 64, action_dim: int = 3):
+    """A squashed Gaussian sample with the pre-tanh action as a leaf, to see where gradients go."""
+    gen = th.Generator().manual_seed(4)
+    mean = th.randn(batch, action_dim, generator=gen).requires_grad_(True)
+    log_std = (0.3 * th.randn(batch, action_dim, generator=gen)).requires_grad_(True)
+    noise = th.randn(batch, action_dim, generator=gen)
+    std = log_std.exp()
+    gaussian_actions = (mean + noise * std).detach().requires_grad_(True)
+    actions = th.tanh(gaussian_actions)
+    log_prob = (squashed_log_prob(gaussian_actions, mean, std)).reshape(-1, 1)
+    return mean, log_std, std, noise, gaussian_actions, actions, log_prob
+
+
+def test_score_reading_moves_mean_and_std_only():
+    mean, log_std, std, noise, gaussian_actions, actions, log_prob = gaussian_sample()
+    term = forward_kl_log_prob("score", log_prob, gaussian_actions, actions, mean, std)
+    # Its value is log pi(a_1|s), as under the pathwise reading
+    assert th.allclose(term, log_prob)
+    grad_mean, grad_log_std, grad_action = th.autograd.grad(
+        term.sum(), [mean, log_std, gaussian_actions], allow_unused=True, materialize_grads=True
+    )
+    # No gradient through the sampled action, and the score in closed form: eps / std and eps^2 - 1
+    assert th.count_nonzero(grad_action) == 0
+    assert th.allclose(grad_mean, noise / std, rtol=1e-5, atol=1e-6)
+    assert th.allclose(grad_log_std, noise**2 - 1, rtol=1e-5, atol=1e-6)
+
+
+def test_pathwise_reading_goes_through_the_action():
+    mean, _, std, _, gaussian_actions, actions, log_prob = gaussian_sample()
+    term = forward_kl_log_prob("pathwise", log_prob, gaussian_actions, actions, mean, std)
+    assert term is log_prob
+    (grad_action,) = th.autograd.grad(term.sum(), [gaussian_actions])
+    assert th.count_nonzero(grad_action) > 0
+
+
+def test_beta_zero_gives_the_same_numbers_under_both_readings():
+    models = [
+        MeSO("MlpPolicy", "Pendulum-v1", beta=0.0, forward_kl_gradient=reading, learning_starts=50, seed=5).learn(200)
+        for reading in ("score", "pathwise")
+    ]
+    assert_same_parameters(*models)
+
+
+def test_readings_differ_with_beta():
+    models = [
+        MeSO("MlpPolicy", "Pendulum-v1", forward_kl_gradient=reading, learning_starts=50, seed=5).learn(200)
+        for reading in ("score", "pathwise")
+    ]
+    actor_a, actor_b = (model.actor.state_dict() for model in models)
+    assert any(not th.equal(actor_a[key], actor_b[key]) for key in actor_a)
 
 
 def test_ratio_bounds_during_training():
@@ -325,6 +398,9 @@ class ExplodingEnv(gym.Env):
         (dict(n_ratio_samples=0), "`n_ratio_samples` must be an int >= 1"),
         (dict(n_ratio_samples=2.0), "`n_ratio_samples` must be an int >= 1"),
         (dict(n_ratio_samples=True), "`n_ratio_samples`"),
+        (dict(forward_kl_gradient="reparameterised"), "`forward_kl_gradient` must be one of ('score', 'pathwise')"),
+        (dict(forward_kl_gradient=None), "`forward_kl_gradient`"),
+        (dict(compile_update="yes"), "`compile_update` must be a bool or None"),
     ],
 )
 def test_bad_input_raises_before_env_is_built(kwargs, message):

@@ -1,32 +1,62 @@
+import contextlib
+import io
+import json
 import math
+import os
+import pathlib
 import warnings
+import zipfile
 from collections import defaultdict
-from typing import Any, ClassVar, TypeVar
+from collections.abc import Iterable, Iterator
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.distributions import TanhBijector
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, ReplayBufferSamples, Schedule
 from stable_baselines3.common.utils import polyak_update
-from torch.distributions import Normal
-from torch.nn import functional as F
 
-from sb3_meso.meso.fused import FusedMlpUpdate, fused_update_unsupported
-from sb3_meso.meso.policies import (
-    CnnPolicy,
-    EnsembleContinuousCritic,
-    MlpPolicy,
-    MultiInputPolicy,
-    SACPolicy,
+from sb3_meso.meso.compilation import compile_loss
+from sb3_meso.meso.objective import (
+    FORWARD_KL_GRADIENTS,
+    actor_loss,
+    critic_loss,
+    critic_target,
+    forward_kl_log_prob,
+    importance_ratio,
     squashed_log_prob,
+    temperature_loss,
 )
+from sb3_meso.meso.policies import CnnPolicy, EnsembleContinuousCritic, MlpPolicy, MultiInputPolicy, SACPolicy
 
 SelfMeSO = TypeVar("SelfMeSO", bound="MeSO")
 
 ALPHA_PRIME_SCHEDULES = ("linear", "constant")
+
+# Set to 0 to make ``compile_update=None`` (the default) mean eager in every process, e.g. a test suite's workers.
+COMPILE_UPDATE_ENV = "SB3_MESO_COMPILE_UPDATE"
+
+
+class PolicyNoise(NamedTuple):
+    """The standard-normal draws of one gradient step (``None`` under gSDE, whose noise is the actor's)."""
+
+    first: th.Tensor | None
+    next_state: th.Tensor | None
+    extra: th.Tensor
+
+
+class PolicySample(NamedTuple):
+    """An action of the squashed Gaussian policy, ``a = tanh(u)``, with its log-prob and the Gaussian's parameters."""
+
+    actions: th.Tensor
+    log_prob: th.Tensor
+    gaussian_actions: th.Tensor
+    mean: th.Tensor
+    std: th.Tensor
 
 
 def _check_non_negative(name: str, value: Any) -> float:
@@ -59,6 +89,59 @@ def _check_n_ratio_samples(n_ratio_samples: Any, beta: float) -> int:
             stacklevel=3,
         )
     return int(n_ratio_samples)
+
+
+def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"`{name}` must be one of {choices}, got {value!r}")
+    return value
+
+
+def _check_optional_bool(name: str, value: Any) -> bool | None:
+    if value is not None and not isinstance(value, bool):
+        raise ValueError(f"`{name}` must be a bool or None, got {value!r}")
+    return value
+
+
+@contextlib.contextmanager
+def _bf16_float32_matmuls() -> Iterator[None]:
+    """float32 matrix products computed by oneDNN in bf16 (fp32 inputs, outputs and accumulation), then restored."""
+    previous = th.backends.mkldnn.matmul.fp32_precision
+    th.backends.mkldnn.matmul.fp32_precision = "bf16"
+    try:
+        yield
+    finally:
+        th.backends.mkldnn.matmul.fp32_precision = previous
+
+
+def _polyak_update(params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:
+    """
+    SB3's ``polyak_update``, ``target = target * (1 - tau) + tau * param``, with the same two float operations
+    per element (so the same numbers, bit for bit), as two multi-tensor kernels instead of two per tensor.
+    """
+    with th.no_grad():
+        targets = [target.data for target in target_params]
+        sources = [param.data for param in params]
+        if len(targets) != len(sources):
+            raise ValueError(f"polyak update of {len(targets)} target tensors from {len(sources)} tensors")
+        th._foreach_mul_(targets, 1 - tau)
+        th._foreach_add_(targets, sources, alpha=tau)
+
+
+def _saved_attribute_names(path: str | pathlib.Path | io.BufferedIOBase) -> set[str]:
+    """The names of the attributes in a model zip's ``data`` entry (nothing is deserialised); a file object is rewound."""
+    if isinstance(path, io.BufferedIOBase):
+        position = path.tell()
+        try:
+            with zipfile.ZipFile(path) as archive:
+                return set(json.loads(archive.read("data")))
+        finally:
+            path.seek(position)
+    path = pathlib.Path(path)
+    if not path.exists() and path.with_suffix(".zip").exists():
+        path = path.with_suffix(".zip")
+    with zipfile.ZipFile(path) as archive:
+        return set(json.loads(archive.read("data")))
 
 
 def _check_alpha_prime_schedule(schedule: Any) -> str | Schedule:
@@ -100,7 +183,7 @@ class MeSO(SAC):
     n-step returns, HER) is SB3's ``SAC``; with ``beta=0, alpha_prime_weight=1, alpha_prime_schedule="constant"``
     MeSO is SB3's SAC, bit for bit.
 
-    Paper: "MeSO: Max-Entropy Stable Optimization" (``shared/seed/meso-paper.txt``)
+    Paper: "MeSO: Max-Entropy Stable Optimization"; equation numbers in the code are the paper's.
 
     :param policy: The policy model to use (MlpPolicy, CnnPolicy, ...)
     :param env: The environment to learn from (if registered in Gym, can be str)
@@ -148,11 +231,20 @@ class MeSO(SAC):
     :param n_ratio_samples: number ``K`` of actions per state used for the self-normalised estimate of
         ``log Z(s)`` in the ratio (the actor's reparameterised action plus ``K - 1`` further draws from the
         same distribution). With ``K = 1`` the ratio is always 1 (a warning says so). Must be an int >= 1.
-    :param fused_update: compute the gradient step's gradients in closed form, into buffers reused from step
-        to step, instead of with autograd (``sb3_meso/meso/fused.py``; the same update up to float32 rounding,
-        and faster). It applies where the policy allows it, i.e. ``MlpPolicy`` with ReLU layers, the ensemble
-        critic and no gSDE; elsewhere, and with ``fused_update=False``, the autograd step runs.
-        ``uses_fused_update`` says which one runs.
+    :param forward_kl_gradient: how the forward-KL term of Eq. (16) is differentiated: ``"score"`` (the paper,
+        default) takes the gradient of ``log pi_phi(a|s)`` at the fixed sampled action, through the Gaussian's
+        mean and std only; ``"pathwise"`` (an ablation, this project's first reading) differentiates it through
+        the reparameterised action too, which only scales the entropy bonus to ``alpha (1 - beta w)``.
+        Both give the same loss value. See ``docs/algorithm.md``.
+    :param compile_update: run the critic and actor losses through ``torch.compile`` (forward and backward
+        passes; the optimizer steps and random draws stay eager, so the numbers are the eager step's within
+        float32 rounding). ``None`` (default) means ``True`` unless the environment variable
+        ``SB3_MESO_COMPILE_UPDATE`` is ``0``. Compilation happens once, at the first ``train()`` call; if it
+        fails, one warning names the reason and the eager step runs. ``uses_compiled_update`` says which runs.
+    :param bf16_matmul: compute the networks' matrix products in bf16 in the gradient step (weights, optimizer
+        state, activations and losses stay float32; oneDNN rounds the products' inputs to bf16 and accumulates in
+        float32), which CPUs with AMX or AVX-512-BF16 run several times faster. Opt-in: see ``docs/performance.md``
+        for its speed and what is known of its effect on learning. CPU only.
     :param stats_window_size: Window size for the rollout logging, specifying the number of episodes to average
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
@@ -200,7 +292,9 @@ class MeSO(SAC):
         alpha_prime_schedule: str | Schedule = "linear",
         ratio_clip: tuple[float, float] = (0.8, 1.2),
         n_ratio_samples: int = 2,
-        fused_update: bool = True,
+        forward_kl_gradient: str = "score",
+        compile_update: bool | None = None,
+        bf16_matmul: bool = False,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -215,10 +309,12 @@ class MeSO(SAC):
         self.alpha_prime_schedule = _check_alpha_prime_schedule(alpha_prime_schedule)
         self.ratio_clip = _check_ratio_clip(ratio_clip)
         self.n_ratio_samples = _check_n_ratio_samples(n_ratio_samples, self.beta)
-        if not isinstance(fused_update, bool):
-            raise ValueError(f"`fused_update` must be a bool, got {fused_update!r}")
-        self.fused_update = fused_update
-        self._fused_update: FusedMlpUpdate | None = None
+        self.forward_kl_gradient = _check_choice("forward_kl_gradient", forward_kl_gradient, FORWARD_KL_GRADIENTS)
+        self.compile_update = _check_optional_bool("compile_update", compile_update)
+        if not isinstance(bf16_matmul, bool):
+            raise ValueError(f"`bf16_matmul` must be a bool, got {bf16_matmul!r}")
+        self.bf16_matmul = bf16_matmul
+        self._compiled_losses: dict[str, Any] | None = None
         super().__init__(
             policy,
             env,
@@ -254,22 +350,58 @@ class MeSO(SAC):
         super()._setup_model()
         # ``load`` restores attributes from JSON, where the ``ratio_clip`` tuple became a list.
         self.ratio_clip = _check_ratio_clip(self.ratio_clip)
-        self._fused_update = None
-        if self.fused_update:
-            unsupported = fused_update_unsupported(self)
-            if unsupported is None:
-                self._fused_update = FusedMlpUpdate()
-            elif self.verbose >= 1:
-                print(f"MeSO: the fused update does not support {unsupported}; the autograd step runs instead")
+        self._compiled_losses = None
+        if self.bf16_matmul and self.device.type != "cpu":
+            raise ValueError(f"`bf16_matmul` runs on the CPU (oneDNN), not on {self.device}")
+        if self.bf16_matmul and not th.ops.mkldnn._is_mkldnn_bf16_supported():
+            raise ValueError("`bf16_matmul`: this CPU has no bf16 matrix instructions (AMX or AVX-512-BF16)")
+        compile_update = self.compile_update
+        if compile_update is None:
+            compile_update = os.environ.get(COMPILE_UPDATE_ENV, "1") != "0"
+        if compile_update:
+            self._compiled_losses = {name: compile_loss(loss, self.device) for name, loss in self._eager_losses.items()}
 
     @property
-    def uses_fused_update(self) -> bool:
-        """Whether ``train`` runs the closed-form gradient step (see ``fused_update``)."""
-        return self._fused_update is not None
+    def _eager_losses(self) -> dict[str, Any]:
+        return {"critic": self._critic_loss, "actor": self._actor_loss}
+
+    def _stop_compiling(self, reason: str) -> None:
+        warnings.warn(f"MeSO: the compiled update failed ({reason}); the eager step runs instead", UserWarning)
+        self._compiled_losses = None
+
+    @property
+    def uses_compiled_update(self) -> bool:
+        """Whether ``train`` runs the losses through ``torch.compile`` (see ``compile_update``)."""
+        return self._compiled_losses is not None
 
     def _excluded_save_params(self) -> list[str]:
-        # The fused update only holds scratch buffers; it is rebuilt by ``_setup_model`` on load.
-        return [*super()._excluded_save_params(), "_fused_update"]
+        # Compiled functions cannot be saved; ``_setup_model`` rebuilds them on load.
+        return [*super()._excluded_save_params(), "_compiled_losses"]
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMeSO],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMeSO:
+        """
+        SB3's ``load``. A model saved before ``forward_kl_gradient`` existed was trained with the ``"pathwise"``
+        reading, so it loads with that reading, and a warning says so.
+        """
+        if "forward_kl_gradient" not in kwargs and "forward_kl_gradient" not in _saved_attribute_names(path):
+            warnings.warn(
+                "MeSO: this model was saved before `forward_kl_gradient` existed; it loads with the objective it was "
+                "trained with, forward_kl_gradient='pathwise' (the default is now 'score', the paper's Eq. 16)",
+                UserWarning,
+                stacklevel=2,
+            )
+            kwargs["forward_kl_gradient"] = "pathwise"
+        return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     def alpha_prime_factor(self, progress_remaining: float | None = None) -> float:
         """
@@ -289,25 +421,6 @@ class MeSO(SAC):
             multiplier = float(self.alpha_prime_schedule(progress_remaining))  # type: ignore[operator]
         return self.alpha_prime_weight * multiplier
 
-    def _importance_ratio(
-        self, log_prob_pi: th.Tensor, q_values: th.Tensor, ent_coef: th.Tensor
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """
-        Clipped, self-normalised importance ratio ``w = pi_Q(a_1|s) / pi(a_1|s)`` (Eq. 15, Remark 2).
-
-        :param log_prob_pi: ``log pi(a_k|s)`` for the ``K`` actions, shape ``(K, batch)``
-        :param q_values: ``Qmin(s, a_k)`` for the ``K`` actions, shape ``(K, batch)``
-        :param ent_coef: the current temperature ``alpha``
-        :return: ``w`` (detached, shape ``(batch, 1)``) and the fraction of states whose ratio was clipped
-        """
-        lo, hi = self.ratio_clip
-        # l_k = log pi_Q(a_k|s) + log Z(s) - log pi(a_k|s); log Z cancels in the self-normalisation below.
-        log_weights = q_values / ent_coef - log_prob_pi
-        log_ratio = log_weights[0] - (th.logsumexp(log_weights, dim=0) - math.log(self.n_ratio_samples))
-        ratio = log_ratio.exp()
-        clip_fraction = ((ratio < lo) | (ratio > hi)).float().mean()
-        return ratio.clamp(lo, hi).reshape(-1, 1), clip_fraction
-
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         # Switch to train mode (this affects batch norm / dropout)
         self.policy.set_training_mode(True)
@@ -318,8 +431,6 @@ class MeSO(SAC):
 
         # Progress only moves between calls to train(), so alpha'/alpha is fixed within one call.
         alpha_prime_factor = self.alpha_prime_factor()
-        n_ratio_samples = self.n_ratio_samples if self.beta > 0 else 1
-        actor_params = list(self.actor.parameters())
         # Logged values stay tensors until the end of the call: one host sync per train(), not per step.
         stats: defaultdict[str, list[th.Tensor]] = defaultdict(list)
 
@@ -327,162 +438,217 @@ class MeSO(SAC):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             # For n-step replay, discount factor is gamma**n_steps (when no early termination)
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-            if self._fused_update is not None:
-                self._fused_update.gradient_step(self, replay_data, discounts, alpha_prime_factor, n_ratio_samples, stats)
-            else:
-                self._gradient_step(replay_data, discounts, alpha_prime_factor, n_ratio_samples, actor_params, stats)
+            self._gradient_step(replay_data, discounts, alpha_prime_factor, stats)
 
             if gradient_step % self.target_update_interval == 0:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                _polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
                 # Copy running stats, see SB3 GH issue #996
                 polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
 
         self._n_updates += gradient_steps
         self._record_stats(stats)
 
+    def _draw_noise(self, actions: th.Tensor) -> PolicyNoise:
+        """
+        The standard-normal draws of one gradient step, made eagerly and in the order SB3's SAC makes them
+        (``a_1 ~ pi(.|s)``, then ``a' ~ pi(.|s')``), then ``a_2..a_K ~ pi(.|s)``: the compiled and the eager step
+        take the same draws as inputs. Under gSDE the actor's exploration matrix is the noise of ``a_1`` and ``a'``.
+        """
+        batch_size, action_dim = actions.shape
+        first = next_state = None
+        if not self.use_sde:
+            # What torch.distributions.Normal.rsample draws
+            first = th.empty_like(actions).normal_()
+            next_state = th.empty_like(actions).normal_()
+        # K - 1 further draws; none when beta = 0 (the ratio is not used then)
+        n_extra = self.n_ratio_samples - 1 if self.beta > 0 else 0
+        extra = th.empty(n_extra, batch_size, action_dim, dtype=actions.dtype, device=actions.device).normal_()
+        return PolicyNoise(first, next_state, extra)
+
+    def _sample_policy(self, observations: PyTorchObs, noise: th.Tensor | None) -> PolicySample:
+        """``a = tanh(u)``, ``u ~ pi(.|s)`` reparameterised with ``noise``, and ``log pi(a|s)`` (SB3's ``action_log_prob``)."""
+        if noise is None:
+            # gSDE: the noise is the actor's exploration matrix, so SB3's sampler draws the action.
+            actions, log_prob = self.actor.action_log_prob(observations)
+            gaussian = self.actor.action_dist.distribution
+            # The pre-tanh action as SB3's gSDE log-prob recovers it
+            gaussian_actions = TanhBijector.inverse(actions)
+            return PolicySample(actions, log_prob.reshape(-1, 1), gaussian_actions, gaussian.mean, gaussian.stddev)
+        mean, log_std, _ = self.actor.get_action_dist_params(observations)
+        std = log_std.exp()
+        # torch.distributions.Normal.rsample: loc + eps * scale
+        gaussian_actions = mean + noise * std
+        actions = th.tanh(gaussian_actions)
+        log_prob = squashed_log_prob(gaussian_actions, actions, mean, std)
+        return PolicySample(actions, log_prob.reshape(-1, 1), gaussian_actions, mean, std)
+
+    def _critic_loss(
+        self,
+        observations: PyTorchObs,
+        actions: th.Tensor,
+        next_observations: PyTorchObs,
+        rewards: th.Tensor,
+        dones: th.Tensor,
+        discounts: th.Tensor | float,
+        next_noise: th.Tensor | None,
+        alpha_prime: th.Tensor,
+    ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """The critic loss, Eq. (17)-(18), and nothing to log besides it."""
+        with th.no_grad():
+            next_sample = self._sample_policy(next_observations, next_noise)
+            next_q_values = _q_values(self.critic_target, next_observations, next_sample.actions)
+            target_q_values = critic_target(rewards, dones, discounts, next_q_values, next_sample.log_prob, alpha_prime)
+        current_q_values = self.critic(observations, actions)
+        return critic_loss(current_q_values, target_q_values), {}
+
+    def _actor_loss(
+        self, observations: PyTorchObs, noise: th.Tensor | None, extra_noise: th.Tensor, ent_coef: th.Tensor
+    ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        """
+        The actor loss, Eq. (15)/(16), with the critic after its update, and the values it logs.
+
+        The ratio's ``K - 1`` extra actions reuse ``pi(.|s)`` (no second actor pass) and go through the critic in
+        one batched call without autograd: in the same call as ``a_1`` they would be carried through the backward
+        pass too.
+        """
+        sample = self._sample_policy(observations, noise)
+        min_q_values, _ = th.min(_q_values(self.critic, observations, sample.actions), dim=1, keepdim=True)
+        terms = {"log_prob": sample.log_prob.detach(), "q_mean": min_q_values.detach().mean()}
+        terms["policy_std"] = sample.std.detach().mean()
+        ratio = forward_kl_term = None
+        if self.beta > 0:
+            n_extra = extra_noise.shape[0]
+            if n_extra > 0:
+                with th.no_grad():
+                    mean, std = sample.mean.detach(), sample.std.detach()
+                    gaussian_extra = mean + extra_noise * std
+                    actions_extra = th.tanh(gaussian_extra)
+                    log_prob_extra = squashed_log_prob(gaussian_extra, actions_extra, mean, std)
+                    q_extra = _q_values(
+                        self.critic, _repeat_obs(observations, n_extra), actions_extra.reshape(-1, actions_extra.shape[-1])
+                    )
+                    min_q_extra = q_extra.min(dim=1).values.reshape(n_extra, -1)
+                ratio, clip_fraction = importance_ratio(
+                    th.cat([sample.log_prob.reshape(1, -1), log_prob_extra]),
+                    th.cat([min_q_values.reshape(1, -1), min_q_extra]),
+                    ent_coef,
+                    self.ratio_clip,
+                )
+            else:
+                # K = 1: the self-normalised ratio is exactly 1
+                ratio, clip_fraction = th.ones_like(min_q_values), th.zeros((), device=min_q_values.device)
+            terms.update(ratio_mean=ratio.mean(), ratio_clip_fraction=clip_fraction)
+            forward_kl_term = forward_kl_log_prob(
+                self.forward_kl_gradient, sample.log_prob, sample.gaussian_actions, sample.actions, sample.mean, sample.std
+            )
+        loss = actor_loss(sample.log_prob, min_q_values, ent_coef, self.beta, ratio, forward_kl_term)
+        return loss, terms
+
     def _gradient_step(
         self,
         replay_data: ReplayBufferSamples,
         discounts: th.Tensor | float,
         alpha_prime_factor: float,
-        n_ratio_samples: int,
-        actor_params: list[th.nn.Parameter],
         stats: dict[str, list[th.Tensor]],
     ) -> None:
         """
-        One gradient step of the temperature, the critics and the actor, with autograd (every policy).
+        One gradient step of the critics, the actor and the temperature, with autograd (every policy), through
+        the compiled losses where ``uses_compiled_update``.
+
+        SB3's SAC updates the temperature first, but every loss of the step uses the temperature from before that
+        update, and the temperature loss only needs the detached ``log pi(a_1|s)``: updating it last changes no
+        number, and lets the actor's forward pass serve both losses.
 
         :param replay_data: the sampled minibatch
         :param discounts: ``gamma`` (or ``gamma ** n`` per sample for n-step replay)
         :param alpha_prime_factor: ``alpha' / alpha`` for this ``train()`` call
-        :param n_ratio_samples: ``K`` (1 when ``beta = 0``: the ratio is not used)
-        :param actor_params: the actor's parameters, the only ones the actor loss updates
         :param stats: logged values, appended as tensors
         """
         # `log_std` may have changed between two gradient steps
         if self.use_sde:
             self.actor.reset_noise()
-
-        # a_1 ~ pi(.|s), reparameterised
-        actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
-        log_prob = log_prob.reshape(-1, 1)
-        # Keep pi(.|s): the next-state call below replaces the actor's distribution.
-        gaussian_pi = self.actor.action_dist.distribution
-        stats["policy_std"].append(gaussian_pi.stddev.detach().mean())
-
-        # Temperature alpha: unchanged from SAC
-        ent_coef_loss = None
+        noise = self._draw_noise(replay_data.actions)
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             ent_coef = th.exp(self.log_ent_coef.detach())
-            assert isinstance(self.target_entropy, float)
-            ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
-            stats["ent_coef_loss"].append(ent_coef_loss.detach())
         else:
             ent_coef = self.ent_coef_tensor
-        stats["ent_coef"].append(ent_coef)
+        alpha_prime = ent_coef * alpha_prime_factor
 
-        if ent_coef_loss is not None and self.ent_coef_optimizer is not None:
+        critic_loss_value, _ = self._minimise(
+            "critic",
+            self.critic.optimizer,
+            replay_data.observations,
+            replay_data.actions,
+            replay_data.next_observations,
+            replay_data.rewards,
+            replay_data.dones,
+            discounts,
+            noise.next_state,
+            alpha_prime,
+        )
+        # The critic is frozen for the actor's backward pass: it takes no gradient from the actor loss.
+        self._critic_parameters_require_grad(False)
+        try:
+            actor_loss_value, terms = self._minimise(
+                "actor", self.actor.optimizer, replay_data.observations, noise.first, noise.extra, ent_coef
+            )
+        finally:
+            self._critic_parameters_require_grad(True)
+
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            assert isinstance(self.target_entropy, float)
+            ent_coef_loss = temperature_loss(self.log_ent_coef, terms["log_prob"], self.target_entropy)
             self.ent_coef_optimizer.zero_grad()
             ent_coef_loss.backward()
             self.ent_coef_optimizer.step()
-
-        alpha_prime = ent_coef * alpha_prime_factor
+            stats["ent_coef_loss"].append(ent_coef_loss.detach())
+        stats["ent_coef"].append(ent_coef)
         stats["alpha_prime"].append(alpha_prime)
+        stats["critic_loss"].append(critic_loss_value)
+        stats["actor_loss"].append(actor_loss_value)
+        for key in ("q_mean", "policy_std", "ratio_mean", "ratio_clip_fraction"):
+            if key in terms:
+                stats[key].append(terms[key])
 
-        with th.no_grad():
-            next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
-            next_q_values = _q_values(self.critic_target, replay_data.next_observations, next_actions)
-            next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
-            # Eq. (17): the entropy term of the target uses alpha', not alpha
-            next_q_values = next_q_values - alpha_prime * next_log_prob.reshape(-1, 1)
-            target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+    def _critic_parameters_require_grad(self, requires_grad: bool) -> None:
+        for param_group in self.critic.optimizer.param_groups:
+            for param in param_group["params"]:
+                param.requires_grad_(requires_grad)
 
-        # Eq. (18), summed over the critics
-        current_q_values = self.critic(replay_data.observations, replay_data.actions)
-        critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
-        assert isinstance(critic_loss, th.Tensor)
-        stats["critic_loss"].append(critic_loss.detach())
-
-        self.critic.optimizer.zero_grad()
-        critic_loss.backward()
-        self.critic.optimizer.step()
-
-        # Eq. (15)/(16), multiplied through by alpha: alpha * log pi - beta * alpha * w * log pi - Qmin
-        if n_ratio_samples > 1:
-            min_qf_pi, ratio, clip_fraction = self._actor_q_and_ratio(
-                replay_data.observations, actions_pi, log_prob, gaussian_pi, ent_coef
-            )
-        else:
-            q_values_pi = _q_values(self.critic, replay_data.observations, actions_pi)
-            min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
-            ratio, clip_fraction = None, None
-        stats["q_mean"].append(min_qf_pi.detach().mean())
-        log_prob_weight = self._log_prob_weight(ent_coef, ratio, clip_fraction, stats)
-        actor_loss = (log_prob_weight * log_prob - min_qf_pi).mean()
-        stats["actor_loss"].append(actor_loss.detach())
-
-        self.actor.optimizer.zero_grad()
-        # The critic is frozen in this pass (spec section 2): only the actor's gradients are computed.
-        actor_loss.backward(inputs=actor_params)
-        self.actor.optimizer.step()
-
-    def _log_prob_weight(
-        self,
-        ent_coef: th.Tensor,
-        ratio: th.Tensor | None,
-        clip_fraction: th.Tensor | None,
-        stats: dict[str, list[th.Tensor]],
-    ) -> th.Tensor:
+    def _minimise(self, loss_name: str, optimizer: th.optim.Optimizer, *inputs: Any) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """
-        ``alpha * (1 - beta * w)``, the weight of ``log pi(a_1|s)`` in the actor loss (Eq. 16 multiplied by
-        ``alpha``), and the ratio's logged values.
+        One optimizer step on the loss ``loss_name`` (``"critic"`` or ``"actor"``), compiled or eager.
 
-        :param ent_coef: the temperature ``alpha``
-        :param ratio: the clipped ratio ``w``, shape ``(batch, 1)``, or ``None`` for ``K = 1``, where it is exactly 1
-        :param clip_fraction: the fraction of clipped ratios (``None`` with ``ratio``)
-        :param stats: logged values, appended as tensors
+        If the compiled loss fails (in its forward or its backward pass, before the optimizer step), the update
+        falls back to the eager losses, with one warning naming the error, and redoes this step with the same
+        inputs. An error that the eager loss raises too is raised.
+        :return: the detached loss and the loss function's logged values
         """
-        if self.beta == 0:
-            return ent_coef
-        if ratio is None or clip_fraction is None:
-            ratio, clip_fraction = th.ones((), device=ent_coef.device), th.zeros((), device=ent_coef.device)
-        stats["ratio_mean"].append(ratio.mean())
-        stats["ratio_clip_fraction"].append(clip_fraction)
-        return ent_coef * (1 - self.beta * ratio)
-
-    def _actor_q_and_ratio(
-        self,
-        observations: PyTorchObs,
-        actions_pi: th.Tensor,
-        log_prob: th.Tensor,
-        gaussian_pi: Normal,
-        ent_coef: th.Tensor,
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """
-        ``Qmin(s, a_1)`` (with gradient through ``a_1``) and the ratio ``w`` with its clip fraction, from
-        ``a_1`` and ``K - 1`` further draws ``a_2..a_K`` from the same ``pi(.|s)`` (no second actor pass).
-
-        The ``K - 1`` extra actions go through the critic in one batched call without autograd: evaluating
-        them in the same call as ``a_1`` would carry them through the backward pass too (measured slower).
-        """
-        n_extra = self.n_ratio_samples - 1
-        batch_size, action_dim = actions_pi.shape
-        min_q_pi = _q_values(self.critic, observations, actions_pi).min(dim=1, keepdim=True).values
-        with th.no_grad():
-            gaussian_extra = gaussian_pi.sample((n_extra,))
-            log_prob_extra = squashed_log_prob(gaussian_pi, gaussian_extra)
-            actions_extra = th.tanh(gaussian_extra).reshape(-1, action_dim)
-            q_extra = _q_values(self.critic, _repeat_obs(observations, n_extra), actions_extra).min(dim=1).values
-            min_q = th.cat([min_q_pi.reshape(1, -1), q_extra.reshape(n_extra, batch_size)], dim=0)
-            log_prob_all = th.cat([log_prob.reshape(1, -1), log_prob_extra], dim=0)
-            ratio, clip_fraction = self._importance_ratio(log_prob_all, min_q, ent_coef)
-        return min_q_pi, ratio, clip_fraction
+        losses = self._compiled_losses or self._eager_losses
+        precision = _bf16_float32_matmuls() if self.bf16_matmul else contextlib.nullcontext()
+        with precision:
+            try:
+                loss, terms = losses[loss_name](*inputs)
+                optimizer.zero_grad()
+                loss.backward()
+            except Exception as error:
+                if self._compiled_losses is None:
+                    raise
+                self._stop_compiling(f"{type(error).__name__}: {error}")
+                loss, terms = self._eager_losses[loss_name](*inputs)
+                optimizer.zero_grad()
+                loss.backward()
+        optimizer.step()
+        return loss.detach(), terms
 
     def _record_stats(self, stats: dict[str, list[th.Tensor]]) -> None:
-        means = th.stack([th.stack(values).float().mean() for values in stats.values()]).tolist()
+        # One copy to the host for all values (each is a single number), then the means per key
+        values = th.cat([value.detach().reshape(1).float() for key_values in stats.values() for value in key_values]).tolist()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        for key, value in zip(stats, means, strict=True):
-            self.logger.record(f"train/{key}", value)
+        start = 0
+        for key, key_values in stats.items():
+            self.logger.record(f"train/{key}", sum(values[start : start + len(key_values)]) / len(key_values))
+            start += len(key_values)
 
     def learn(
         self: SelfMeSO,

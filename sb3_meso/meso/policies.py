@@ -20,20 +20,6 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Combine
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
-from torch.distributions import Normal
-
-# Same epsilon as SB3's SquashedDiagGaussianDistribution / TanhBijector log-prob correction.
-TANH_EPSILON = 1e-6
-
-
-def squashed_log_prob(gaussian: Normal, gaussian_actions: th.Tensor) -> th.Tensor:
-    """
-    Log-probability of ``tanh(gaussian_actions)`` under the tanh-squashed ``gaussian``, summed over the
-    last (action) dimension, for samples of any leading shape: SB3's squashed log-prob formula, which only
-    accepts a single (batch, action) matrix.
-    """
-    log_prob = gaussian.log_prob(gaussian_actions).sum(dim=-1)
-    return log_prob - th.log(1 - th.tanh(gaussian_actions) ** 2 + TANH_EPSILON).sum(dim=-1)
 
 
 class EnsembleLinear(nn.Module):
@@ -60,7 +46,7 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, inputs: th.Tensor) -> th.Tensor:
         """:param inputs: ``(n_members, batch, in_features)``; :return: ``(n_members, batch, out_features)``"""
-        return th.baddbmm(self.bias, inputs, self.weight)
+        return th.bmm(inputs, self.weight) + self.bias
 
 
 class EnsembleContinuousCritic(BaseModel):
@@ -204,5 +190,4 @@ __all__ = [
     "MlpPolicy",
     "MultiInputPolicy",
     "SACPolicy",
-    "squashed_log_prob",
 ]
