@@ -7,6 +7,7 @@ Time one gradient step (``train(gradient_steps=1)``, as ``learn`` calls it) of S
 The variants are timed in interleaved rounds (SAC, MeSO, ..., SAC, MeSO, ...) after a warm-up, so that a change
 in machine load hits all of them alike; the figure is the median over rounds of the mean ms per step in a round.
 The replay buffer holds random transitions of the env's shapes: the cost of a step does not depend on the data.
+The first step of each variant is timed on its own: for the compiled variants it includes the compilation.
 """
 
 import argparse
@@ -103,9 +104,10 @@ def benchmark(
     n_warmup: int,
     clock: str = "wall",
     net_arch: list[int] | None = None,
+    variants: list[str] | None = None,
 ) -> tuple[dict[str, float], dict[str, float]]:
     """:return: the median ms per step of each variant, and the seconds its first step took (compilation included)"""
-    models = {name: prepare(name, env_id, batch_size, net_arch) for name in VARIANTS}
+    models = {name: prepare(name, env_id, batch_size, net_arch) for name in variants or VARIANTS}
     first_step_s = {}
     for name, model in models.items():
         first_step_s[name] = time_steps(model, 1) / 1000
@@ -118,13 +120,19 @@ def benchmark(
 
 
 def profile(
-    env_id: str, batch_size: int, n_steps: int, n_warmup: int, net_arch: list[int] | None = None, row_limit: int = 20
+    env_id: str,
+    batch_size: int,
+    n_steps: int,
+    n_warmup: int,
+    variants: list[str],
+    net_arch: list[int] | None = None,
+    row_limit: int = 20,
 ) -> None:
-    """Print where one variant's gradient step spends its time (torch profiler, operators by self CPU time)."""
+    """Print where each variant's gradient step spends its time (torch profiler, operators by self CPU time)."""
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
-    for name in ("SB3 SAC", "MeSO (ensemble, compiled)"):
+    for name in variants:
         model = prepare(name, env_id, batch_size, net_arch)
         time_steps(model, n_warmup)
         with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -147,6 +155,13 @@ def main(argv: list[str] | None = None) -> None:
         default="wall",
         help="wall: elapsed time (the figure to report); cpu: this thread's CPU time (steadier on a loaded machine)",
     )
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        choices=list(VARIANTS),
+        default=list(VARIANTS),
+        help="what to time; the first is the baseline of the ratio column (default: all, SB3 SAC first)",
+    )
     parser.add_argument("--profile", action="store_true", help="also print a torch-profiler table per variant")
     parser.add_argument(
         "--net-arch",
@@ -166,21 +181,25 @@ def main(argv: list[str] | None = None) -> None:
         f"{args.rounds} rounds x {args.steps} steps after {args.warmup} warm-up steps; "
         f"median {args.clock}-clock ms per gradient step; hidden layers {args.net_arch or [256, 256]}"
     )
-    header = f"{'env':<16} {'batch':>5}  {'variant':<26} {'ms/step':>8}  {'/ SB3 SAC':>9}  {'first step s':>12}"
+    print(
+        f"ratio: ms/step over {args.variants[0]}'s in the same run; first step s: the first train(1) call, "
+        "which includes torch.compile's compilation for the compiled variants"
+    )
+    header = f"{'env':<16} {'batch':>5}  {'variant':<26} {'ms/step':>8}  {'ratio':>9}  {'first step s':>12}"
     print(header)
     print("-" * len(header))
     for env_id in args.envs:
         for batch_size in args.batch_sizes:
             times, first_step_s = benchmark(
-                env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock, args.net_arch
+                env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock, args.net_arch, args.variants
             )
-            baseline = times["SB3 SAC"]
+            baseline = times[args.variants[0]]
             for name, ms in times.items():
                 print(
                     f"{env_id:<16} {batch_size:>5}  {name:<26} {ms:>8.2f}  {ms / baseline:>9.3f}  {first_step_s[name]:>12.2f}"
                 )
             if args.profile:
-                profile(env_id, batch_size, args.steps, args.warmup, args.net_arch)
+                profile(env_id, batch_size, args.steps, args.warmup, args.variants, args.net_arch)
 
 
 if __name__ == "__main__":

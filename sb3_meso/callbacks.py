@@ -1,5 +1,5 @@
 """
-The paper's measures (spec section 6) as a Stable-Baselines3 callback.
+The paper's measures (Fig. 4-7, Table II) as a Stable-Baselines3 callback.
 
 :class:`PaperMetricsCallback` works with any SB3 algorithm. Every ``eval_freq`` environment steps (and once before
 training and once at its end) it runs deterministic episodes on a separate evaluation env and records
@@ -35,6 +35,7 @@ import csv
 import math
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +85,18 @@ def action_smoothness(actions: np.ndarray) -> float:
     """
     diffs = action_differences(actions)
     return float(diffs.mean()) if diffs.size else math.nan
+
+
+@dataclass
+class EvaluationEpisodes:
+    """What one evaluation's episodes gave, per episode (``visited``: the observations of every step)."""
+
+    returns: list[float]
+    lengths: list[int]
+    smoothness: list[float]
+    ctrl_rewards: list[float]
+    actions: list[np.ndarray]
+    visited: list[Any]
 
 
 def _to_vec_env(env: gym.Env | VecEnv) -> VecEnv:
@@ -222,8 +235,8 @@ class PaperMetricsCallback(BaseCallback):
             self.evaluate()
 
     # --- measures -----------------------------------------------------------------------------------------
-    def _run_episodes(self) -> tuple[list[float], list[int], list[float], list[float], list[np.ndarray], list[Any]]:
-        """Run ``n_eval_episodes`` episodes; return returns, lengths, smoothness, ctrl sums, episode actions, obs."""
+    def _run_episodes(self) -> EvaluationEpisodes:
+        """Run ``n_eval_episodes`` deterministic episodes and measure each."""
         smoothness: list[float] = []
         ctrl: list[float] = []
         episode_actions: list[np.ndarray] = []
@@ -255,7 +268,9 @@ class PaperMetricsCallback(BaseCallback):
             return_episode_rewards=True,
             warn=False,
         )
-        return list(map(float, returns)), list(map(int, lengths)), smoothness, ctrl, episode_actions, visited
+        return EvaluationEpisodes(
+            list(map(float, returns)), list(map(int, lengths)), smoothness, ctrl, episode_actions, visited
+        )
 
     def _batch_measures(self, visited: list[Any]) -> tuple[float, float]:
         model = self.model
@@ -285,9 +300,10 @@ class PaperMetricsCallback(BaseCallback):
             except AttributeError as e:
                 raise AssertionError("Training and eval env are not wrapped the same way") from e
         self.model.policy.set_training_mode(False)
-        returns, lengths, smoothness, ctrl, episode_actions, visited = self._run_episodes()
-        std, q_min = self._batch_measures(visited)
-        ctrl_values = [c for c in ctrl if not math.isnan(c)]
+        episodes = self._run_episodes()
+        returns, lengths, smoothness = episodes.returns, episodes.lengths, episodes.smoothness
+        std, q_min = self._batch_measures(episodes.visited)
+        ctrl_values = [c for c in episodes.ctrl_rewards if not math.isnan(c)]
         record = {
             "timesteps": int(self.num_timesteps),
             "wall_time_s": time.perf_counter() - self._start_time,
@@ -302,7 +318,7 @@ class PaperMetricsCallback(BaseCallback):
         }
         self.records.append(record)
         self._last_eval_timestep = self.num_timesteps
-        self.last_action_diffs = action_differences(episode_actions[0])
+        self.last_action_diffs = action_differences(episodes.actions[0])
 
         for key in EVALUATION_FIELDS[3:]:
             if not math.isnan(record[key]):

@@ -3,25 +3,37 @@
 import importlib
 import sys
 
+from sb3_meso.version import __version__
+
+# command: (module whose main(argv) runs it, what it does)
 COMMANDS = {
-    "train": "sb3_meso.train",
-    "enjoy": "sb3_meso.enjoy",
-    "compare": "sb3_meso.compare",
-    "report": "sb3_meso.report",
+    "train": ("sb3_meso.train", "train with the RL Zoo (every zoo flag; --algo meso reads our hyperparams/meso.yml)"),
+    "enjoy": ("sb3_meso.enjoy", "run a trained agent with the RL Zoo's enjoy"),
+    "compare": ("sb3_meso.experiments.compare", "train a grid of algorithms x envs x seeds with the paper's measures"),
+    "report": ("sb3_meso.experiments.report", "Markdown tables (95% CIs, IQM) and the paper's figures of a grid"),
 }
 
 
+def usage() -> str:
+    lines = [f"usage: sb3-meso {{{','.join(COMMANDS)}}} [args...]  (sb3-meso COMMAND --help for its options)", ""]
+    lines += [f"  {command:<8} {description}" for command, (_, description) in COMMANDS.items()]
+    lines += ["", "  --version  print the version", "  --help     print this message"]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Dispatch to ``sb3_meso.<command>.main(argv)``, the same entry that ``python -m sb3_meso.<command>`` runs."""
+    """Dispatch to ``<module>.main(argv)``, the same entry that ``python -m <module>`` runs."""
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "--version":
+        print(f"sb3-meso {__version__}")
+        return
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
-        usage = f"usage: sb3-meso {{{','.join(COMMANDS)}}} [args...]"
         if argv and argv[0] not in ("-h", "--help"):
-            sys.exit(f"{usage}\nsb3-meso: unknown command {argv[0]!r}")
-        print(usage)
+            sys.exit(f"{usage()}\nsb3-meso: unknown command {argv[0]!r}")
+        print(usage())
         return
     command, *rest = argv
-    importlib.import_module(COMMANDS[command]).main(rest)
+    importlib.import_module(COMMANDS[command][0]).main(rest)
 
 
 if __name__ == "__main__":

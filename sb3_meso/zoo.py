@@ -21,19 +21,8 @@ from sb3_meso.meso import MeSO
 
 ALGO_NAME = "meso"
 PYBULLET_EXTRA = "sb3-meso[pybullet]"
-# The two Roboschool Flagrun tasks of the paper, provided today by pybullet-envs-gymnasium (spec section 5).
+# The two Roboschool Flagrun tasks of the paper, provided today by pybullet-envs-gymnasium (Table I).
 PYBULLET_ENV_IDS = ("HumanoidFlagrunBulletEnv-v0", "HumanoidFlagrunHarderBulletEnv-v0")
-# Table IV of the paper: initial weight ``w`` of alpha' (``alpha_prime_weight``) per environment.
-PAPER_ALPHA_PRIME_WEIGHTS: dict[str, float] = {
-    "Humanoid-v5": 7.0,
-    "Ant-v5": 7.0,
-    "HalfCheetah-v5": 1.0,
-    "Walker2d-v5": 1.0,
-    "Hopper-v5": 1.0,
-    "Swimmer-v5": 1.0,
-    "HumanoidFlagrunBulletEnv-v0": 0.0,
-    "HumanoidFlagrunHarderBulletEnv-v0": 0.0,
-}
 # Modules of rl_zoo3 that look algorithms up in an ``ALGOS`` table, imported at registration. The other zoo scripts
 # (``enjoy``, ``record_video``, ...) import the same dict from ``rl_zoo3.utils`` (``enjoy`` needs ``requests``,
 # so it is only imported by ``sb3_meso.enjoy``).
@@ -83,6 +72,7 @@ def sample_meso_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     hyperparams["beta"] = trial.suggest_float("beta", 0.0, 1.0)
     hyperparams["alpha_prime_weight"] = trial.suggest_categorical("alpha_prime_weight", [0.0, 0.5, 1.0, 3.0, 7.0, 10.0])
     hyperparams["n_ratio_samples"] = trial.suggest_categorical("n_ratio_samples", [2, 4, 8])
+    hyperparams["forward_kl_gradient"] = trial.suggest_categorical("forward_kl_gradient", ["score", "pathwise"])
     return hyperparams
 
 

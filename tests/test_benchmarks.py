@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+# The eager variants: the compiled ones are timed once, in test_step_time_smoke (compilation takes seconds).
+EAGER = ["SB3 SAC", "MeSO (SB3 layout, eager)", "MeSO (ensemble, eager)"]
 
 
 def run_script(name: str, argv: list[str], monkeypatch) -> None:
@@ -14,45 +16,63 @@ def run_script(name: str, argv: list[str], monkeypatch) -> None:
     runpy.run_path(str(BENCHMARKS / name), run_name="__main__")
 
 
+def variant_lines(out: str, env_id: str = "HalfCheetah-v5") -> dict[str, list[float]]:
+    lines = {}
+    for line in out.splitlines():
+        if line.startswith(env_id):
+            name = line[len(env_id) :].split(maxsplit=1)[1].rsplit(maxsplit=3)[0]
+            lines[name] = [float(x) for x in line.split()[-3:]]
+    return lines
+
+
 def test_step_time_smoke(monkeypatch, capsys):
     run_script("step_time.py", ["--steps", "2", "--rounds", "1", "--warmup", "1", "--batch-sizes", "32"], monkeypatch)
     out = capsys.readouterr().out
-    for variant in ("SB3 SAC", "MeSO (SB3 layout)", "MeSO (ensemble, autograd)", "MeSO (fast path)"):
-        line = next(line for line in out.splitlines() if line.startswith("HalfCheetah-v5") and variant in line)
-        ms, ratio = (float(x) for x in line.split()[-2:])
-        assert ms > 0 and ratio > 0
+    runs = variant_lines(out)
+    variants = runpy.run_path(str(BENCHMARKS / "step_time.py"))["VARIANTS"]
+    assert list(runs) == list(variants)
+    for name, (ms, ratio, first_step_s) in runs.items():
+        assert ms > 0 and ratio > 0 and first_step_s > 0, name
+    assert runs["SB3 SAC"][1] == 1.0
+    # The compiled variants' first step includes the compilation
+    assert runs["MeSO (ensemble, compiled)"][2] > 10 * runs["MeSO (ensemble, eager)"][2]
     assert "torch thread" in out
 
 
 def test_step_time_net_arch(monkeypatch, capsys):
     argv = ["--steps", "2", "--rounds", "1", "--warmup", "1", "--batch-sizes", "8", "--net-arch", "8", "8"]
+    argv += ["--variants", *EAGER]
     run_script("step_time.py", argv, monkeypatch)
     out = capsys.readouterr().out
     assert "hidden layers [8, 8]" in out
-    assert sum(line.startswith("HalfCheetah-v5") for line in out.splitlines()) == 4
+    assert list(variant_lines(out)) == EAGER
     prepare = runpy.run_path(str(BENCHMARKS / "step_time.py"))["prepare"]
-    for name in ("SB3 SAC", "MeSO (SB3 layout)", "MeSO (fast path)"):
+    for name in EAGER:
         model = prepare(name, "Pendulum-v1", 8, [8, 8])
         assert model.actor.latent_pi[0].out_features == 8, name
         assert model.policy.net_arch == [8, 8]
-    assert not prepare("MeSO (SB3 layout)", "Pendulum-v1", 8).policy_kwargs.get("net_arch")
+    assert not prepare("MeSO (SB3 layout, eager)", "Pendulum-v1", 8).policy_kwargs.get("net_arch")
 
 
 def test_step_time_profile(monkeypatch, capsys):
-    argv = ["--steps", "1", "--rounds", "1", "--warmup", "1", "--batch-sizes", "16", "--profile"]
+    argv = ["--steps", "1", "--rounds", "1", "--warmup", "1", "--batch-sizes", "16", "--profile", "--variants", *EAGER[::2]]
     run_script("step_time.py", argv, monkeypatch)
     out = capsys.readouterr().out
-    assert "== MeSO (fast path)" in out and "Self CPU" in out
+    assert "== SB3 SAC" in out and "== MeSO (ensemble, eager)" in out and "Self CPU" in out
 
 
 @pytest.mark.parametrize("clock", ["wall", "cpu"])
 def test_step_time_clocks(monkeypatch, capsys, clock):
-    argv = ["--steps", "1", "--rounds", "1", "--warmup", "1", "--batch-sizes", "16", "--clock", clock]
+    argv = ["--steps", "1", "--rounds", "1", "--warmup", "1", "--batch-sizes", "16", "--clock", clock, "--variants", *EAGER]
     run_script("step_time.py", argv, monkeypatch)
     assert f"median {clock}-clock" in capsys.readouterr().out
 
 
 def test_learn_time_smoke(monkeypatch, capsys):
-    run_script("learn_time.py", ["--env", "Pendulum-v1", "--timesteps", "120", "--learning-starts", "60"], monkeypatch)
+    argv = ["--env", "Pendulum-v1", "--timesteps", "120", "--learning-starts", "60"]
+    run_script("learn_time.py", [*argv, "--algos", "SB3 SAC", "MeSO (SB3 layout, eager)"], monkeypatch)
     out = capsys.readouterr().out
-    assert "SB3 SAC" in out and "x SB3 SAC's speed" in out and "MeSO (fast path)" in out
+    assert "SB3 SAC" in out and "x SB3 SAC's speed" in out and "MeSO (SB3 layout, eager)" in out
+    # Eager steps compile nothing: their first train() call is not much slower than the others
+    compile_seconds = [float(line.split("compilation")[1].split()[0]) for line in out.splitlines() if "compilation" in line]
+    assert len(compile_seconds) == 2 and all(seconds < 1.0 for seconds in compile_seconds)

@@ -9,9 +9,15 @@ def test_dispatches_to_module_main(monkeypatch):
     calls = []
     monkeypatch.setattr("sb3_meso.train.main", lambda argv: calls.append(("train", argv)))
     monkeypatch.setattr("sb3_meso.enjoy.main", lambda argv: calls.append(("enjoy", argv)))
+    monkeypatch.setattr("sb3_meso.experiments.report.main", lambda argv: calls.append(("report", argv)))
     cli.main(["train", "--algo", "meso", "--env", "Pendulum-v1"])
     cli.main(["enjoy", "--algo", "meso"])
-    assert calls == [("train", ["--algo", "meso", "--env", "Pendulum-v1"]), ("enjoy", ["--algo", "meso"])]
+    cli.main(["report", "results"])
+    assert calls == [
+        ("train", ["--algo", "meso", "--env", "Pendulum-v1"]),
+        ("enjoy", ["--algo", "meso"]),
+        ("report", ["results"]),
+    ]
 
 
 def test_unknown_command_exits_with_usage():
@@ -20,10 +26,20 @@ def test_unknown_command_exits_with_usage():
     assert "unknown command 'trian'" in str(error.value) and "usage: sb3-meso" in str(error.value)
 
 
-def test_help_lists_commands(capsys):
+def test_help_lists_commands_with_what_each_does(capsys):
     cli.main(["--help"])
     out = capsys.readouterr().out
-    assert all(command in out for command in ("train", "enjoy", "compare", "report"))
+    for command, words in (("train", "RL Zoo"), ("enjoy", "trained agent"), ("compare", "grid"), ("report", "figures")):
+        (line,) = [line for line in out.splitlines() if line.strip().startswith(command + " ")]
+        assert words in line, line
+    assert "--version" in out
+
+
+def test_version(capsys):
+    from sb3_meso import __version__
+
+    cli.main(["--version"])
+    assert capsys.readouterr().out.strip() == f"sb3-meso {__version__}"
 
 
 def test_console_script_is_declared():

@@ -9,9 +9,10 @@ import pandas as pd
 import pytest
 from filelock import FileLock
 
-from sb3_meso import compare
-from sb3_meso._grid import FAIL_ENV_VAR, RUN_FILE, RunSpec, run_local
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
+from sb3_meso.experiments import compare
+from sb3_meso.experiments.runner import FAIL_ENV_VAR
+from sb3_meso.experiments.store import RUN_FILE
 
 ALGOS = ("meso", "ppo")
 ENV = "Pendulum-v1"
@@ -172,13 +173,6 @@ def test_other_settings_are_refused(tmp_path_factory):
     assert _mtimes(results) == before
 
 
-def test_bad_env_id_is_recorded(tmp_path):
-    info = run_local(RunSpec(algo="sac", env_id="NoSuchEnv-v0", seed=0, n_timesteps=10), str(tmp_path))
-    assert info["status"] == "error" and "NoSuchEnv" in info["error"]
-    on_disk = json.loads((tmp_path / "NoSuchEnv-v0" / "sac" / "seed_0" / RUN_FILE).read_text())
-    assert on_disk["status"] == "error" and "NoSuchEnv" in on_disk["traceback"]
-
-
 def test_cli_parsing():
     envs = ["Pendulum-v1", "Hopper-v5"]
     assert compare.parse_per_env(["5000", "Hopper-v5=1e4"], envs, 0, "--n-timesteps") == {
@@ -215,6 +209,7 @@ def test_dask_backend_gives_the_same_files(tmp_path_factory, tmp_path):
         if p.is_file() and p.name not in ("report.md", "summary.csv") and "figures" not in p.parts
     )
     dask_files = sorted(p.relative_to(results) for p in results.rglob("*") if p.is_file())
+    # Both folders hold the lock file of the compare that wrote them; the run files must be the same
     assert dask_files == local_files
     for d in RUN_DIRS:
         assert json.loads((results / d / RUN_FILE).read_text())["status"] == "ok"

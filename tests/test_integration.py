@@ -57,14 +57,23 @@ def test_save_load_round_trip(tmp_path, use_sde):
     assert loaded._n_updates == n_updates + 100
 
 
+def assert_trained(model: MeSO, learn_steps: int) -> None:
+    """``learn`` ran MeSO's update: parameters moved from their initial values, stayed finite, and it logged."""
+    initial = {key: tensor.clone() for key, tensor in model.policy.state_dict().items()}
+    model.learn(learn_steps)
+    assert model._n_updates > 0
+    moved = [key for key, tensor in model.policy.state_dict().items() if not th.equal(tensor, initial[key])]
+    assert any(key.startswith("actor.") for key in moved) and any(key.startswith("critic.") for key in moved)
+    assert all(th.isfinite(tensor).all() for tensor in model.policy.state_dict().values())
+
+
 def test_multi_input_policy():
-    MeSO("MultiInputPolicy", SimpleMultiObsEnv(random_start=False, discrete_actions=False), **SMALL).learn(120)
+    assert_trained(MeSO("MultiInputPolicy", SimpleMultiObsEnv(random_start=False, discrete_actions=False), **SMALL), 120)
 
 
 def test_cnn_policy():
     env = FakeImageEnv(screen_height=40, screen_width=40, n_channels=1, discrete=False)
-    model = MeSO("CnnPolicy", env, buffer_size=200, **{**SMALL, "policy_kwargs": dict(net_arch=[16])})
-    model.learn(80)
+    assert_trained(MeSO("CnnPolicy", env, buffer_size=200, **{**SMALL, "policy_kwargs": dict(net_arch=[16])}), 80)
 
 
 def test_vec_env_two_envs():
@@ -86,10 +95,21 @@ def test_her_replay_buffer():
     assert model._n_updates > 0
 
 
-def test_n_step_replay():
+def test_n_step_replay_feeds_per_sample_discounts(monkeypatch):
     model = MeSO("MlpPolicy", "Pendulum-v1", n_steps=3, **SMALL)
-    model.learn(150)
-    assert model.replay_buffer.__class__.__name__ == "NStepReplayBuffer"
+    seen = []
+    sample = model.replay_buffer.sample
+
+    def recording_sample(*args, **kwargs):
+        batch = sample(*args, **kwargs)
+        seen.append(batch.discounts)
+        return batch
+
+    monkeypatch.setattr(model.replay_buffer, "sample", recording_sample)
+    assert_trained(model, 150)
+    # The buffer hands MeSO gamma ** n per sample (the hand computation checks how the target uses it)
+    assert seen and all(d is not None and d.shape == (SMALL["batch_size"], 1) for d in seen)
+    assert all(th.all(d <= model.gamma + 1e-6) and th.all(d >= model.gamma**3 - 1e-6) for d in seen)
 
 
 @pytest.mark.parametrize(

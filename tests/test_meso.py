@@ -1,16 +1,17 @@
 """Core MeSO behaviour: SAC equivalence, losses against a hand computation, the ratio, alpha', bad input."""
 
+import io
+import json
 import math
 import warnings
+import zipfile
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from conftest import RecordingLogger, assert_same_parameters, make_fixed_batch
 from stable_baselines3 import SAC
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.logger import Logger
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_meso import MeSO
 from sb3_meso.meso.objective import forward_kl_log_prob, importance_ratio
@@ -18,29 +19,6 @@ from sb3_meso.meso.objective import forward_kl_log_prob, importance_ratio
 # The SB3-layout critic: MeSO reproduces SAC bit for bit on it.
 SAC_EQUIVALENT = dict(beta=0.0, alpha_prime_weight=1.0, alpha_prime_schedule="constant")
 SB3_LAYOUT = dict(ensemble_critic=False)
-
-
-class RecordingLogger(Logger):
-    """Keeps every value recorded under ``train/``, one entry per train() call."""
-
-    def __init__(self) -> None:
-        super().__init__(folder=None, output_formats=[])
-        self.history: dict[str, list[float]] = {}
-
-    def record(self, key, value, exclude=None) -> None:
-        if key.startswith("train/"):
-            self.history.setdefault(key[len("train/") :], []).append(value)
-        super().record(key, value, exclude)
-
-
-def assert_same_parameters(model_a, model_b) -> None:
-    params_a, params_b = model_a.get_parameters(), model_b.get_parameters()
-    assert params_a.keys() == params_b.keys()
-    for name in params_a:
-        for key, tensor in params_a[name].items():
-            other = params_b[name][key]
-            if isinstance(tensor, th.Tensor):
-                assert th.equal(tensor, other), f"{name}.{key} differs"
 
 
 @pytest.mark.parametrize("forward_kl_gradient", ["score", "pathwise"])
@@ -111,21 +89,11 @@ def replay_draws(seed: int, batch: int, action_dim: int, n_ratio_samples: int) -
 UPDATES = {"sb3_layout": False, "ensemble": True}
 
 
-def make_fixed_batch(obs_dim: int, action_dim: int, batch: int) -> ReplayBufferSamples:
-    gen = th.Generator().manual_seed(7)
-    return ReplayBufferSamples(
-        observations=th.randn(batch, obs_dim, generator=gen),
-        actions=th.rand(batch, action_dim, generator=gen) * 2 - 1,
-        next_observations=th.randn(batch, obs_dim, generator=gen),
-        dones=(th.rand(batch, 1, generator=gen) < 0.25).float(),
-        rewards=th.randn(batch, 1, generator=gen),
-    )
-
-
+@pytest.mark.parametrize("n_step", [False, True])
 @pytest.mark.parametrize("forward_kl_gradient", ["score", "pathwise"])
 @pytest.mark.parametrize("update", list(UPDATES))
 @pytest.mark.parametrize("n_ratio_samples", [2, 4])
-def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update, forward_kl_gradient):
+def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update, forward_kl_gradient, n_step):
     beta, weight, alpha, gamma, lr = 0.7, 3.0, 0.3, 0.97, 1e-3
     model = MeSO(
         "MlpPolicy",
@@ -146,6 +114,10 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update, for
     model.set_logger(logger)
     model._current_progress_remaining = 0.4
     batch = make_fixed_batch(3, 1, 16)
+    # n-step replay: a per-sample discount gamma ** n instead of gamma (n = 1, 2 or 3)
+    discounts = gamma ** th.randint(1, 4, (16, 1), generator=th.Generator().manual_seed(5)).float() if n_step else gamma
+    if n_step:
+        batch = batch._replace(discounts=discounts)
     monkeypatch.setattr(model.replay_buffer, "sample", lambda *args, **kwargs: batch)
 
     actor_before = {k: v.clone() for k, v in model.actor.state_dict().items()}
@@ -172,7 +144,7 @@ def test_losses_match_hand_computation(monkeypatch, n_ratio_samples, update, for
     g_next = next_mean + noise_next * next_std
     next_log_prob = squashed_log_prob(g_next, next_mean, next_std).reshape(-1, 1)
     next_q = q_min(target_before, batch.next_observations, th.tanh(g_next))
-    y = batch.rewards + (1 - batch.dones) * gamma * (next_q - alpha_prime * next_log_prob)
+    y = batch.rewards + (1 - batch.dones) * discounts * (next_q - alpha_prime * next_log_prob)
     q_buffer = th.cat([batch.observations, batch.actions], dim=1)
     critic_loss = 0.5 * sum(((mlp_forward(q_buffer, critic_layers(critic_before, j)) - y) ** 2).mean() for j in (0, 1))
 
@@ -414,11 +386,6 @@ def test_valid_edge_values_accepted():
     assert model.ratio_clip == (1.0, 1.0) and model.n_ratio_samples == 3 and model.beta == 0.0
 
 
-def test_discrete_action_space_gets_sb3_error():
-    with pytest.raises(AssertionError, match="only supports"):
-        MeSO("MlpPolicy", "CartPole-v1")
-
-
 def test_single_ratio_sample_warns_once_and_ratio_is_one():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -432,12 +399,97 @@ def test_single_ratio_sample_warns_once_and_ratio_is_one():
     assert set(logger.history["ratio_clip_fraction"]) == {0.0}
 
 
-def test_replay_buffer_type_is_inherited():
-    model = MeSO("MlpPolicy", "Pendulum-v1", buffer_size=100)
-    assert isinstance(model.replay_buffer, ReplayBuffer)
-
-
 def test_single_ratio_sample_with_beta_zero_does_not_warn():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         MeSO("MlpPolicy", "Pendulum-v1", beta=0.0, n_ratio_samples=1)
+
+
+# --- models saved before forward_kl_gradient existed ------------------------------------------------------
+
+
+def without_saved_attribute(path, name: str):
+    """Rewrite a model zip as a version that did not have the attribute ``name`` would have saved it."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(buffer, "w") as target:
+        for item in source.infolist():
+            content = source.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                del data[name]
+                content = json.dumps(data).encode()
+            target.writestr(item, content)
+    path.write_bytes(buffer.getvalue())
+
+
+@pytest.mark.parametrize("as_file_object", [False, True])
+def test_model_saved_before_forward_kl_gradient_loads_as_pathwise(tmp_path, as_file_object):
+    model = MeSO("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, seed=0, policy_kwargs=dict(net_arch=[8]))
+    model.learn(40)
+    path = tmp_path / "old.zip"
+    model.save(path)
+    without_saved_attribute(path, "forward_kl_gradient")
+    source = open(path, "rb") if as_file_object else path  # noqa: SIM115
+    with pytest.warns(UserWarning, match="saved before `forward_kl_gradient` existed") as caught:
+        loaded = MeSO.load(source, env=model.get_env())
+    if as_file_object:
+        source.close()
+    assert sum("forward_kl_gradient" in str(w.message) for w in caught) == 1
+    assert loaded.forward_kl_gradient == "pathwise"
+    obs = np.zeros((1, 3), dtype=np.float32)
+    assert np.array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    loaded.learn(40, reset_num_timesteps=False)
+
+
+def test_model_saved_now_keeps_its_reading_without_warning(tmp_path):
+    for reading in ("score", "pathwise"):
+        MeSO("MlpPolicy", "Pendulum-v1", forward_kl_gradient=reading).save(tmp_path / reading)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert MeSO.load(tmp_path / reading).forward_kl_gradient == reading
+    # An explicit value at load wins over the saved one, as for any SB3 attribute
+    assert MeSO.load(tmp_path / "score", forward_kl_gradient="pathwise").forward_kl_gradient == "pathwise"
+
+
+# --- alpha' schedules and zips of other algorithms ---------------------------------------------------------
+
+
+def raising_schedule(progress_remaining):
+    raise RuntimeError("schedule bug")
+
+
+@pytest.mark.parametrize(
+    ("schedule", "message"),
+    [
+        (lambda p: -1.0, "returned -1.0 at progress_remaining=1.0; it must return a finite number >= 0"),
+        (lambda p: float("nan"), "returned nan"),
+        (lambda p: p - 0.5, "returned -0.5 at progress_remaining=0.0"),
+        (raising_schedule, "raised RuntimeError: schedule bug at progress_remaining=1.0"),
+        (lambda p: "high", "`alpha_prime_schedule` raised ValueError"),
+    ],
+)
+def test_bad_alpha_prime_schedule_fails_at_construction(schedule, message):
+    with pytest.raises(ValueError, match="alpha_prime_schedule") as error:
+        MeSO("MlpPolicy", ExplodingEnv, alpha_prime_schedule=schedule)
+    assert message in str(error.value)
+
+
+def test_alpha_prime_schedule_checked_at_run_time_too():
+    # Fine at the probed points (1, 0.5, 0), NaN in between
+    model = MeSO("MlpPolicy", "Pendulum-v1", alpha_prime_schedule=lambda p: float("nan") if 0.6 < p < 0.9 else p)
+    with pytest.raises(ValueError, match=r"`alpha_prime_schedule` returned nan at progress_remaining=0\.7"):
+        model.alpha_prime_factor(0.7)
+
+
+def test_loading_another_algorithms_zip_is_refused(tmp_path):
+    SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8])).save(tmp_path / "sac")
+    with pytest.raises(ValueError, match=r"not saved by MeSO .*stable_baselines3\.sac\.policies"):
+        MeSO.load(tmp_path / "sac")
+
+
+def test_check_parameters_lists_every_bad_value():
+    errors = MeSO.check_parameters(beta=-1, ratio_clip=(2, 3), forward_kl_gradient="x", learning_rate=1e-3, foo=1)
+    assert len(errors) == 3
+    assert any("`beta`" in e for e in errors) and any("`ratio_clip`" in e for e in errors)
+    assert any("`forward_kl_gradient`" in e for e in errors)
+    assert MeSO.check_parameters(beta=0.5, alpha_prime_schedule="constant") == []

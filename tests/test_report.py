@@ -10,8 +10,8 @@ import pytest
 from scipy import stats
 from test_compare import ALGOS, ENV, SEEDS, tiny_grid
 
-from sb3_meso import report
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
+from sb3_meso.experiments import report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -130,6 +130,16 @@ def test_report_numbers_on_hand_made_results(tmp_path):
     assert 1.0 <= lo < 22.0 < hi <= 100.0
     assert "`td3/Hopper-v5/3`: RuntimeError: boom" in markdown
     assert "8 finished run(s), 1 failed" in markdown
+
+
+def test_curves_with_few_points_have_markers(tmp_path_factory, monkeypatch):
+    runs, _, _ = report.load_runs(tiny_grid(tmp_path_factory)["dir"])
+    figures = []
+    monkeypatch.setattr(report.plt, "close", figures.append)
+    report._plot_over_training(runs, "mean_return", "return", "title", tmp_path_factory.mktemp("fig") / "curves.png")
+    (figure,) = figures
+    lines = figure.axes[0].get_lines()
+    assert lines and all(line.get_marker() == "o" for line in lines)
 
 
 def test_bootstrap_and_iqm_edge_cases():

@@ -15,7 +15,6 @@ import yaml
 
 from sb3_meso import MeSO
 from sb3_meso.zoo import (
-    PAPER_ALPHA_PRIME_WEIGHTS,
     PYBULLET_ENV_IDS,
     PYBULLET_EXTRA,
     default_conf_file,
@@ -26,7 +25,7 @@ from sb3_meso.zoo import (
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 HAS_PYBULLET = importlib.util.find_spec("pybullet_envs_gymnasium") is not None
-# Table IV of the paper (spec section 5), written out here independently of sb3_meso.zoo
+# Table IV of the paper, written out here independently of sb3_meso.zoo
 TABLE_IV = {
     "Humanoid-v5": 7,
     "Ant-v5": 7,
@@ -110,10 +109,12 @@ def test_sampler_is_sac_sampler_plus_meso_params():
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     trial = study.ask()
     params = sample_meso_params(trial, n_actions=1, n_envs=1, additional_args={"using_her_replay_buffer": False})
-    assert {"beta", "alpha_prime_weight", "n_ratio_samples"} <= set(trial.params)
+    meso_keys = ("beta", "alpha_prime_weight", "n_ratio_samples", "forward_kl_gradient")
+    assert set(meso_keys) <= set(trial.params)
+    assert params["forward_kl_gradient"] in ("score", "pathwise")
     sac_trial = optuna.trial.FixedTrial(dict(trial.params))
     sac_params = sample_sac_params(sac_trial, 1, 1, {"using_her_replay_buffer": False})
-    assert {k: v for k, v in params.items() if k not in ("beta", "alpha_prime_weight", "n_ratio_samples")} == sac_params
+    assert {k: v for k, v in params.items() if k not in meso_keys} == sac_params
     # The sampled values build a model
     MeSO("MlpPolicy", "Pendulum-v1", **params, learning_starts=10**6, device="cpu")
 
@@ -139,7 +140,6 @@ def test_meso_yml_entries():
         "Reacher-v5",
     }
     assert expected_envs <= set(hyperparams)
-    assert PAPER_ALPHA_PRIME_WEIGHTS == TABLE_IV
     for env_id, weight in TABLE_IV.items():
         entry = hyperparams[env_id]
         assert entry["alpha_prime_weight"] == weight, env_id

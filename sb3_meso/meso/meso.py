@@ -97,6 +97,12 @@ def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
     return value
 
 
+def _check_bool(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"`{name}` must be a bool, got {value!r}")
+    return value
+
+
 def _check_optional_bool(name: str, value: Any) -> bool | None:
     if value is not None and not isinstance(value, bool):
         raise ValueError(f"`{name}` must be a bool or None, got {value!r}")
@@ -128,29 +134,63 @@ def _polyak_update(params: Iterable[th.Tensor], target_params: Iterable[th.Tenso
         th._foreach_add_(targets, sources, alpha=tau)
 
 
-def _saved_attribute_names(path: str | pathlib.Path | io.BufferedIOBase) -> set[str]:
-    """The names of the attributes in a model zip's ``data`` entry (nothing is deserialised); a file object is rewound."""
+def _saved_attributes(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
+    """A model zip's ``data`` entry as raw JSON (nothing is deserialised); a file object is rewound."""
     if isinstance(path, io.BufferedIOBase):
         position = path.tell()
         try:
             with zipfile.ZipFile(path) as archive:
-                return set(json.loads(archive.read("data")))
+                return json.loads(archive.read("data"))
         finally:
             path.seek(position)
     path = pathlib.Path(path)
     if not path.exists() and path.with_suffix(".zip").exists():
         path = path.with_suffix(".zip")
     with zipfile.ZipFile(path) as archive:
-        return set(json.loads(archive.read("data")))
+        return json.loads(archive.read("data"))
+
+
+def _schedule_multiplier(schedule: Schedule, progress_remaining: float) -> float:
+    """A callable ``alpha_prime_schedule``'s value, which must be a finite number >= 0 (``alpha'`` is an entropy weight)."""
+    try:
+        value = float(schedule(progress_remaining))
+    except Exception as error:
+        raise ValueError(
+            f"`alpha_prime_schedule` raised {type(error).__name__}: {error} at progress_remaining={progress_remaining}"
+        ) from error
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(
+            f"`alpha_prime_schedule` returned {value!r} at progress_remaining={progress_remaining}; "
+            "it must return a finite number >= 0"
+        )
+    return value
 
 
 def _check_alpha_prime_schedule(schedule: Any) -> str | Schedule:
-    if callable(schedule) or schedule in ALPHA_PRIME_SCHEDULES:
+    if isinstance(schedule, str) and schedule in ALPHA_PRIME_SCHEDULES:
+        return schedule
+    if callable(schedule):
+        # Probed now, so that a broken schedule fails before any environment step is spent
+        for progress_remaining in (1.0, 0.5, 0.0):
+            _schedule_multiplier(schedule, progress_remaining)
         return schedule
     raise ValueError(
         f"`alpha_prime_schedule` must be one of {ALPHA_PRIME_SCHEDULES} or a callable progress_remaining -> multiplier, "
         f"got {schedule!r}"
     )
+
+
+# MeSO's own constructor arguments and their checks (all run before SAC's constructor)
+_PARAMETER_CHECKS: dict[str, Any] = {
+    "beta": lambda value: _check_non_negative("beta", value),
+    "alpha_prime_weight": lambda value: _check_non_negative("alpha_prime_weight", value),
+    "alpha_prime_schedule": _check_alpha_prime_schedule,
+    "ratio_clip": _check_ratio_clip,
+    "n_ratio_samples": lambda value: _check_n_ratio_samples(value, beta=0.0),
+    "forward_kl_gradient": lambda value: _check_choice("forward_kl_gradient", value, FORWARD_KL_GRADIENTS),
+    "compile_update": lambda value: _check_optional_bool("compile_update", value),
+    "bf16_matmul": lambda value: _check_bool("bf16_matmul", value),
+}
 
 
 def _repeat_obs(obs: PyTorchObs, n_repeats: int) -> PyTorchObs:
@@ -311,9 +351,7 @@ class MeSO(SAC):
         self.n_ratio_samples = _check_n_ratio_samples(n_ratio_samples, self.beta)
         self.forward_kl_gradient = _check_choice("forward_kl_gradient", forward_kl_gradient, FORWARD_KL_GRADIENTS)
         self.compile_update = _check_optional_bool("compile_update", compile_update)
-        if not isinstance(bf16_matmul, bool):
-            raise ValueError(f"`bf16_matmul` must be a bool, got {bf16_matmul!r}")
-        self.bf16_matmul = bf16_matmul
+        self.bf16_matmul = _check_bool("bf16_matmul", bf16_matmul)
         self._compiled_losses: dict[str, Any] | None = None
         super().__init__(
             policy,
@@ -361,6 +399,23 @@ class MeSO(SAC):
         if compile_update:
             self._compiled_losses = {name: compile_loss(loss, self.device) for name, loss in self._eager_losses.items()}
 
+    @classmethod
+    def check_parameters(cls, **kwargs: Any) -> list[str]:
+        """
+        What is wrong with MeSO's own arguments among ``kwargs``, without building anything: the checks the
+        constructor makes (``sb3-meso compare`` runs them on a grid's hyperparameters before any run starts).
+
+        :return: one message per bad value (empty when all are valid)
+        """
+        errors = []
+        for name, check in _PARAMETER_CHECKS.items():
+            if name in kwargs:
+                try:
+                    check(kwargs[name])
+                except ValueError as error:
+                    errors.append(str(error))
+        return errors
+
     @property
     def _eager_losses(self) -> dict[str, Any]:
         return {"critic": self._critic_loss, "actor": self._actor_loss}
@@ -390,10 +445,18 @@ class MeSO(SAC):
         **kwargs: Any,
     ) -> SelfMeSO:
         """
-        SB3's ``load``. A model saved before ``forward_kl_gradient`` existed was trained with the ``"pathwise"``
-        reading, so it loads with that reading, and a warning says so.
+        SB3's ``load``, for a model that MeSO saved (another algorithm's zip raises ``ValueError``). A model saved
+        before ``forward_kl_gradient`` existed was trained with the ``"pathwise"`` reading, so it loads with that
+        reading, and a warning says so.
         """
-        if "forward_kl_gradient" not in kwargs and "forward_kl_gradient" not in _saved_attribute_names(path):
+        saved = _saved_attributes(path)
+        if "beta" not in saved:
+            policy_module = (saved.get("policy_class") or {}).get("__module__", "unknown")
+            raise ValueError(
+                f"{path} was not saved by MeSO (it has none of MeSO's parameters; its policy comes from {policy_module}): "
+                "load it with the class that saved it, e.g. stable_baselines3.SAC.load"
+            )
+        if "forward_kl_gradient" not in kwargs and "forward_kl_gradient" not in saved:
             warnings.warn(
                 "MeSO: this model was saved before `forward_kl_gradient` existed; it loads with the objective it was "
                 "trained with, forward_kl_gradient='pathwise' (the default is now 'score', the paper's Eq. 16)",
@@ -418,7 +481,7 @@ class MeSO(SAC):
         elif self.alpha_prime_schedule == "constant":
             multiplier = 1.0
         else:
-            multiplier = float(self.alpha_prime_schedule(progress_remaining))  # type: ignore[operator]
+            multiplier = _schedule_multiplier(self.alpha_prime_schedule, progress_remaining)  # type: ignore[arg-type]
         return self.alpha_prime_weight * multiplier
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:

@@ -4,7 +4,7 @@ MeSO's policies: SAC's actor-critic policies, with the twin critics optionally h
 ``ensemble_critic=True`` (the default) stores the ``n_critics`` Q-networks as stacked weights evaluated with
 batched matrix products, so a critic call is one kernel per layer instead of one per layer and critic, and the
 optimizer and Polyak update see 2 tensors per layer instead of ``2 * n_critics``. The networks compute the same
-functions as SB3's ``ContinuousCritic`` (see ``EnsembleContinuousCritic.load_from_continuous_critic``);
+functions as SB3's ``ContinuousCritic`` (``tests/test_ensemble_critic.py`` checks it);
 ``ensemble_critic=False`` builds exactly SB3 SAC's policy, on which MeSO reproduces SAC bit for bit.
 """
 
@@ -107,16 +107,6 @@ class EnsembleContinuousCritic(BaseModel):
 
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         return self._ensemble_forward(obs, actions).unbind(0)
-
-    def load_from_continuous_critic(self, critic: ContinuousCritic) -> None:
-        """Copy the weights of an SB3 ``ContinuousCritic`` with the same architecture into this ensemble."""
-        self.features_extractor.load_state_dict(critic.features_extractor.state_dict())
-        sb3_layers = [[m for m in q_net if isinstance(m, nn.Linear)] for q_net in critic.q_networks]
-        ensemble_layers = [m for m in self.q_networks if isinstance(m, EnsembleLinear)]
-        with th.no_grad():
-            for depth, layer in enumerate(ensemble_layers):
-                layer.weight.copy_(th.stack([q_net[depth].weight.T for q_net in sb3_layers]))
-                layer.bias.copy_(th.stack([q_net[depth].bias.unsqueeze(0) for q_net in sb3_layers]))
 
 
 class MeSOPolicy(SACPolicy):

@@ -1,4 +1,4 @@
-"""The ensemble-critic fast path computes the same update as the SB3 layout, and works wherever it does."""
+"""The ensemble critic computes the same update as SB3's critic layout, and works wherever it does."""
 
 import numpy as np
 import pytest
@@ -12,17 +12,28 @@ from sb3_meso import MeSO
 from sb3_meso.meso.policies import EnsembleContinuousCritic
 
 
+def copy_into_ensemble(ensemble: EnsembleContinuousCritic, critic: ContinuousCritic) -> None:
+    """Copy the weights of an SB3 ``ContinuousCritic`` into an ensemble of the same architecture."""
+    ensemble.features_extractor.load_state_dict(critic.features_extractor.state_dict())
+    sb3_layers = [[m for m in q_net if isinstance(m, th.nn.Linear)] for q_net in critic.q_networks]
+    ensemble_layers = [m for m in ensemble.q_networks if hasattr(m, "bias")]
+    with th.no_grad():
+        for depth, layer in enumerate(ensemble_layers):
+            layer.weight.copy_(th.stack([q_net[depth].weight.T for q_net in sb3_layers]))
+            layer.bias.copy_(th.stack([q_net[depth].bias.unsqueeze(0) for q_net in sb3_layers]))
+
+
 def make_pair(**kwargs):
     common = dict(learning_starts=10, batch_size=32, seed=0, **kwargs)
     policy_kwargs = common.pop("policy_kwargs", {})
     sb3_layout = MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(ensemble_critic=False, **policy_kwargs), **common)
-    fast = MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, **common)
-    fast.actor.load_state_dict(sb3_layout.actor.state_dict())
-    fast.critic.load_from_continuous_critic(sb3_layout.critic)
-    fast.critic_target.load_from_continuous_critic(sb3_layout.critic_target)
+    ensemble = MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, **common)
+    ensemble.actor.load_state_dict(sb3_layout.actor.state_dict())
+    copy_into_ensemble(ensemble.critic, sb3_layout.critic)
+    copy_into_ensemble(ensemble.critic_target, sb3_layout.critic_target)
     with th.no_grad():
-        fast.log_ent_coef.copy_(sb3_layout.log_ent_coef)
-    return sb3_layout, fast
+        ensemble.log_ent_coef.copy_(sb3_layout.log_ent_coef)
+    return sb3_layout, ensemble
 
 
 def ensemble_as_sb3_state(critic: EnsembleContinuousCritic, reference: ContinuousCritic) -> dict[str, th.Tensor]:
@@ -57,11 +68,11 @@ def fixed_batch(batch_size=32):
         dict(policy_kwargs=dict(share_features_extractor=True)),
     ],
 )
-def test_fast_path_computes_the_same_update(monkeypatch, kwargs):
-    sb3_layout, fast = make_pair(**kwargs)
-    assert isinstance(sb3_layout.critic, ContinuousCritic) and isinstance(fast.critic, EnsembleContinuousCritic)
+def test_ensemble_computes_the_same_update(monkeypatch, kwargs):
+    sb3_layout, ensemble = make_pair(**kwargs)
+    assert isinstance(sb3_layout.critic, ContinuousCritic) and isinstance(ensemble.critic, EnsembleContinuousCritic)
     batch = fixed_batch()
-    for model in (sb3_layout, fast):
+    for model in (sb3_layout, ensemble):
         monkeypatch.setattr(model.replay_buffer, "sample", lambda *args, **kw: batch)
         model._current_progress_remaining = 0.6
         model.set_logger(Logger(folder=None, output_formats=[]))
@@ -69,27 +80,29 @@ def test_fast_path_computes_the_same_update(monkeypatch, kwargs):
         model.train(gradient_steps=3, batch_size=32)
 
     for name, tensor in sb3_layout.actor.state_dict().items():
-        assert th.allclose(tensor, fast.actor.state_dict()[name], rtol=1e-5, atol=1e-6), name
+        assert th.allclose(tensor, ensemble.actor.state_dict()[name], rtol=1e-5, atol=1e-6), name
     for critic_name in ("critic", "critic_target"):
         reference = getattr(sb3_layout, critic_name)
-        converted = ensemble_as_sb3_state(getattr(fast, critic_name), reference)
+        converted = ensemble_as_sb3_state(getattr(ensemble, critic_name), reference)
         for name, tensor in reference.state_dict().items():
             if name.startswith("qf"):
                 assert th.allclose(tensor, converted[name], rtol=1e-5, atol=1e-6), f"{critic_name}.{name}"
-    assert th.allclose(sb3_layout.log_ent_coef, fast.log_ent_coef, rtol=1e-6)
+    assert th.allclose(sb3_layout.log_ent_coef, ensemble.log_ent_coef, rtol=1e-6)
     # The update happened (the comparison is not between two untouched copies).
-    assert not th.equal(fast.critic.q_networks[0].weight, fast.critic_target.q_networks[0].weight)
+    assert not th.equal(ensemble.critic.q_networks[0].weight, ensemble.critic_target.q_networks[0].weight)
 
 
 def test_ensemble_forward_matches_sb3_critic():
-    sb3_layout, fast = make_pair()
+    sb3_layout, ensemble = make_pair()
     obs, actions = th.randn(64, 3), th.rand(64, 1) * 2 - 1
     expected = th.cat(sb3_layout.critic(obs, actions), dim=1)
-    assert th.allclose(fast.critic.q_values(obs, actions), expected, atol=1e-6)
-    assert all(th.allclose(q, e, atol=1e-6) for q, e in zip(fast.critic(obs, actions), expected.split(1, dim=1), strict=True))
+    assert th.allclose(ensemble.critic.q_values(obs, actions), expected, atol=1e-6)
+    assert all(
+        th.allclose(q, e, atol=1e-6) for q, e in zip(ensemble.critic(obs, actions), expected.split(1, dim=1), strict=True)
+    )
 
 
-def test_default_is_fast_path_with_fused_adam():
+def test_default_is_the_ensemble_with_fused_adam():
     model = MeSO("MlpPolicy", "Pendulum-v1")
     assert isinstance(model.critic, EnsembleContinuousCritic)
     assert model.critic.optimizer.defaults["fused"] is True

@@ -1,38 +1,32 @@
 """
 One run of a ``sb3-meso compare`` grid: the zoo's ``ExperimentManager`` plus :class:`~sb3_meso.callbacks.PaperMetricsCallback`.
 
-Private helper of :mod:`sb3_meso.compare`. Everything here is importable and picklable, so the same function runs in
-a local worker process and on a dask worker.
-
-Layout of one finished run (``<results_dir>/<env>/<algo>/seed_<seed>/``):
-
-- ``run.json``: written last, atomically (``status`` ``"ok"`` or ``"error"`` with the traceback, wall time,
-  hyperparameters, versions); a run folder without ``run.json`` never exists (runs go to ``seed_<seed>.partial``
-  and are renamed into place when they end)
-- ``evaluations.csv``, ``action_diffs.csv``: see :mod:`sb3_meso.callbacks`
-- ``log.txt``: stdout and stderr of the run
-- ``zoo/``: the zoo's own output (``config.yml`` with the hyperparameters used, ``monitor.csv``, model if saved)
+The worker side of :mod:`sb3_meso.experiments.compare`: a local worker is one process per run
+(:func:`run_in_process`), a dask worker runs :func:`run_remote`. Everything here is importable and picklable. Where a
+run's files go is :mod:`sb3_meso.experiments.store`'s business.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import dataclasses
 import datetime
-import json
 import os
 import platform
-import shutil
+import signal
 import socket
+import sys
 import tempfile
+import threading
 import time
 import traceback
 from pathlib import Path
 from typing import Any
 
-RUN_FILE = "run.json"
-PARTIAL_SUFFIX = ".partial"
+from sb3_meso.experiments.store import LOG_FILE, ResultsStore
+
 # Set to "ALGO/ENV/SEED" to make that run raise (tests of the crash path without a broken env).
 FAIL_ENV_VAR = "SB3_MESO_COMPARE_FAIL"
 
@@ -79,58 +73,6 @@ class RunSpec:
 
 # The settings that make two runs of the same algo/env/seed different experiments.
 SPEC_KEYS = ("algo", "env_id", "seed", "n_timesteps", "eval_freq", "n_eval_episodes", "hyperparams")
-
-
-def run_dir(results_dir: str | os.PathLike, spec: RunSpec) -> Path:
-    """
-    :param results_dir: the grid's results folder
-    :param spec: the run
-    :return: the run's folder
-    """
-    return Path(results_dir) / spec.relative_dir()
-
-
-def read_run_file(path: str | os.PathLike) -> dict[str, Any] | None:
-    """
-    :param path: a run folder
-    :return: the content of its ``run.json``, None if missing or unreadable
-    """
-    try:
-        return json.loads((Path(path) / RUN_FILE).read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def is_finished(results_dir: str | os.PathLike, spec: RunSpec) -> bool:
-    """
-    :param results_dir: the grid's results folder
-    :param spec: the run
-    :return: whether the run finished successfully (such a run is never redone)
-    """
-    info = read_run_file(run_dir(results_dir, spec))
-    return info is not None and info.get("status") == "ok"
-
-
-def settings_mismatch(results_dir: str | os.PathLike, spec: RunSpec) -> dict[str, tuple[Any, Any]]:
-    """
-    Settings of a finished run that differ from ``spec`` (the grid must not mix budgets or hyperparameters).
-
-    :param results_dir: the grid's results folder
-    :param spec: the run as the grid asks for it now
-    :return: ``{setting: (recorded, asked)}``, empty when they agree or the run has not finished
-    """
-    info = read_run_file(run_dir(results_dir, spec)) or {}
-    recorded = info.get("spec")
-    if info.get("status") != "ok" or recorded is None:
-        return {}
-    asked = json.loads(json.dumps({key: getattr(spec, key) for key in SPEC_KEYS}))
-    return {key: (recorded.get(key), asked[key]) for key in SPEC_KEYS if recorded.get(key) != asked[key]}
-
-
-def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
 
 
 def _versions() -> dict[str, str]:
@@ -203,30 +145,33 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams)}
 
 
+def base_info(spec: RunSpec) -> dict[str, Any]:
+    """The part of a run's ``run.json`` known before it starts (also what a run that died without one gets)."""
+    info: dict[str, Any] = {
+        **dataclasses.asdict(spec),
+        "hyperparams_overrides": dict(spec.hyperparams),
+        "spec": {key: getattr(spec, key) for key in SPEC_KEYS},
+        "host": socket.gethostname(),
+    }
+    del info["hyperparams"]
+    return info
+
+
 def execute_run(spec: RunSpec, out_dir: str | os.PathLike) -> dict[str, Any]:
     """
-    Run one grid cell into ``out_dir`` (created empty) and write its ``run.json`` last.
+    Run one grid cell into ``out_dir`` (an empty folder) and return what its ``run.json`` is to hold.
 
     Exceptions of the run are caught and recorded (``status: "error"``); ``KeyboardInterrupt`` propagates.
 
     :param spec: the run
     :param out_dir: the folder to write into
-    :return: the content of ``run.json``
+    :return: the content of ``run.json``, without the integrity record (the store adds it when it commits the run)
     """
     out_dir = Path(out_dir)
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    out_dir.mkdir(parents=True)
-    info: dict[str, Any] = {
-        **dataclasses.asdict(spec),
-        "hyperparams_overrides": dict(spec.hyperparams),
-        "spec": {key: getattr(spec, key) for key in SPEC_KEYS},
-        "started_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "host": socket.gethostname(),
-    }
-    del info["hyperparams"]
+    info = base_info(spec)
+    info["started_at"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     start = time.perf_counter()
-    with open(out_dir / "log.txt", "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+    with open(out_dir / LOG_FILE, "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:
             info.update(_train(spec, out_dir))
             info["status"] = "ok"
@@ -238,36 +183,40 @@ def execute_run(spec: RunSpec, out_dir: str | os.PathLike) -> dict[str, Any]:
     info["wall_time_s"] = time.perf_counter() - start
     info["finished_at"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     info["versions"] = _versions()
-    _write_json_atomic(out_dir / RUN_FILE, info)
     return info
 
 
-def commit_run_dir(staging: Path, final: Path) -> None:
+def _exit_with_parent(parent_pid: int) -> None:
     """
-    Move a run's staging folder into place (replacing any earlier failed attempt).
-
-    :param staging: the folder the run was written into
-    :param final: the run's folder
+    End this worker process when the ``compare`` process that started it dies, however it dies: an orphan must not
+    write into the results folder once its owner is gone.
     """
-    if final.exists():
-        shutil.rmtree(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(staging, final)
+    if sys.platform.startswith("linux"):
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:  # it died before the line above took effect
+        os._exit(1)
+
+    def watch() -> None:  # where no parent-death signal exists (macOS)
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="sb3-meso-parent-watch").start()
 
 
-def run_local(spec: RunSpec, results_dir: str) -> dict[str, Any]:
+def run_in_process(spec: RunSpec, results_dir: str, parent_pid: int) -> None:
     """
-    Worker entry of the local backend: run into ``<run>.partial`` next to the final folder, then rename it into place.
+    Entry of a local worker process, one per run: run into the run's staging folder, then commit it.
 
     :param spec: the run
-    :param results_dir: the grid's results folder (on a file system this process can write)
-    :return: the content of ``run.json``
+    :param results_dir: the grid's results folder (its ``compare`` process holds the lock)
+    :param parent_pid: the ``compare`` process, whose death ends this one
     """
-    final = run_dir(results_dir, spec)
-    staging = final.with_name(final.name + PARTIAL_SUFFIX)
-    info = execute_run(spec, staging)
-    commit_run_dir(staging, final)
-    return info
+    _exit_with_parent(parent_pid)
+    store = ResultsStore(results_dir)
+    staging = store.begin(spec.env_id, spec.algo, spec.seed)
+    store.commit(spec.env_id, spec.algo, spec.seed, execute_run(spec, staging))
 
 
 def run_remote(spec: RunSpec) -> tuple[dict[str, Any], dict[str, bytes]]:
@@ -280,19 +229,7 @@ def run_remote(spec: RunSpec) -> tuple[dict[str, Any], dict[str, bytes]]:
     """
     with tempfile.TemporaryDirectory(prefix="sb3_meso_run_") as tmp:
         out_dir = Path(tmp) / "run"
+        out_dir.mkdir()
         info = execute_run(spec, out_dir)
         files = {str(p.relative_to(out_dir)): p.read_bytes() for p in sorted(out_dir.rglob("*")) if p.is_file()}
     return info, files
-
-
-def write_files(files: dict[str, bytes], out_dir: Path) -> None:
-    """
-    Write the files returned by :func:`run_remote` into ``out_dir``.
-
-    :param files: ``{relative path: bytes}``
-    :param out_dir: destination folder (created)
-    """
-    for rel, data in files.items():
-        path = out_dir / rel
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)

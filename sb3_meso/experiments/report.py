@@ -18,9 +18,9 @@ training. ``summary.csv`` holds the table's numbers unrounded.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
+import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -34,14 +34,15 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from sb3_meso._grid import RUN_FILE
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
+from sb3_meso.experiments.store import ResultsStore
 
 IQM_MIN_SEEDS = 5
 CONFIDENCE_LEVEL = 0.95
 N_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
 FIGURES_DIR = "figures"
+FEW_POINTS = 25
 REPORT_FILE = "report.md"
 SUMMARY_FILE = "summary.csv"
 FIGURE_FILES = {
@@ -98,26 +99,36 @@ def _nanmean(values: Sequence[float]) -> float:
     return float(np.nanmean(x)) if np.any(~np.isnan(x)) else math.nan
 
 
-def load_runs(results_dir: str | os.PathLike) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def load_runs(
+    results_dir: str | os.PathLike,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[tuple[Path, list[str]]]]:
     """
-    Read every run of a results folder.
+    Read every run of a results folder through :class:`~sb3_meso.experiments.store.ResultsStore`, which checks each
+    finished run's files against its integrity record and its budget.
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
-    :return: the finished runs (their ``run.json`` plus ``evaluations`` as a DataFrame and ``action_diffs`` when
-        present, and ``path``), and the failed runs (their ``run.json``)
+    :return: the usable finished runs (their ``run.json`` plus ``evaluations`` as a DataFrame, ``action_diffs``
+        when present, and ``path``), the failed runs (their ``run.json`` and ``path``), and the runs left out as
+        incomplete or damaged (their folder and why)
     """
-    finished, failed = [], []
-    for run_file in sorted(Path(results_dir).glob(f"*/*/seed_*/{RUN_FILE}")):
-        info = json.loads(run_file.read_text())
-        info["path"] = run_file.parent
-        if info.get("status") != "ok":
-            failed.append(info)
+    finished, failed, incomplete = [], [], []
+    for stored in ResultsStore(results_dir).runs():
+        if stored.info is not None and stored.info.get("status") != "ok":
+            failed.append({**stored.info, "path": stored.path})
             continue
-        info["evaluations"] = pd.read_csv(run_file.parent / EVALUATIONS_FILE)
-        diffs_file = run_file.parent / ACTION_DIFFS_FILE
-        info["action_diffs"] = pd.read_csv(diffs_file) if diffs_file.is_file() else None
+        if not stored.ok:
+            incomplete.append((stored.path, stored.problems))
+            continue
+        info = {**stored.info, "path": stored.path}
+        try:
+            info["evaluations"] = pd.read_csv(stored.path / EVALUATIONS_FILE)
+            diffs_file = stored.path / ACTION_DIFFS_FILE
+            info["action_diffs"] = pd.read_csv(diffs_file) if diffs_file.is_file() else None
+        except (OSError, ValueError, pd.errors.ParserError) as error:
+            incomplete.append((stored.path, [f"cannot be read: {type(error).__name__}: {error}"]))
+            continue
         finished.append(info)
-    return finished, failed
+    return finished, failed, incomplete
 
 
 def _algo_order(algos: Sequence[str]) -> list[str]:
@@ -247,7 +258,9 @@ def _plot_over_training(runs: Sequence[dict[str, Any]], column: str, ylabel: str
         algos = _algo_order([a for e, a in curves if e == env])
         for algo in algos:
             curve = curves[(env, algo)]
-            ax.plot(curve["timesteps"], curve["mean"], label=algo, color=colors[algo])
+            # Markers where a curve has few points, so that a short grid's curves stay visible
+            marker = "o" if len(curve) <= FEW_POINTS else None
+            ax.plot(curve["timesteps"], curve["mean"], label=algo, color=colors[algo], marker=marker, markersize=4)
             if curve["low"].notna().any():
                 ax.fill_between(curve["timesteps"], curve["low"], curve["high"], color=colors[algo], alpha=0.2)
         if not algos:
@@ -297,21 +310,26 @@ def _plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(results_dir: str | os.PathLike, output_dir: str | os.PathLike | None = None) -> Path:
+def write_report(
+    results_dir: str | os.PathLike, output_dir: str | os.PathLike | None = None
+) -> tuple[Path, list[tuple[Path, list[str]]]]:
     """
     Write ``report.md``, ``summary.csv`` and the figures.
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
     :param output_dir: where to write (default: ``results_dir``)
-    :return: the path of ``report.md``
+    :return: the path of ``report.md``, and the runs left out as incomplete or damaged (folder, reasons)
     """
     results_dir = Path(results_dir)
+    if not results_dir.is_dir():
+        raise SystemExit(f"sb3-meso report: {results_dir} is not a folder (nothing was written)")
     output_dir = Path(output_dir) if output_dir is not None else results_dir
+    runs, failed, incomplete = load_runs(results_dir)
+    if not runs:
+        reasons = "".join(f"\n  {path}: {'; '.join(problems)}" for path, problems in incomplete)
+        raise SystemExit(f"sb3-meso report: no usable finished runs under {results_dir}{reasons}")
     figures = output_dir / FIGURES_DIR
     figures.mkdir(parents=True, exist_ok=True)
-    runs, failed = load_runs(results_dir)
-    if not runs:
-        raise SystemExit(f"no finished runs under {results_dir}")
     table = summarize(runs)
     table.to_csv(output_dir / SUMMARY_FILE, index=False)
 
@@ -341,7 +359,8 @@ def write_report(results_dir: str | os.PathLike, output_dir: str | os.PathLike |
     lines = [
         "# sb3-meso comparison report",
         "",
-        f"Results: `{results_dir}`: {len(runs)} finished run(s), {len(failed)} failed.",
+        f"Results: `{results_dir}`: {len(runs)} finished run(s), {len(failed)} failed, "
+        f"{len(incomplete)} incomplete or damaged (left out).",
         "",
         "Final return: mean over seeds of the deterministic policy's mean return at the last evaluation (after the "
         f"whole budget); 95% CI: percentile bootstrap over seeds ({N_RESAMPLES} resamples); IQM: interquartile mean "
@@ -369,24 +388,40 @@ def write_report(results_dir: str | os.PathLike, output_dir: str | os.PathLike |
     ]
     if failed:
         lines += ["## Failed runs", ""]
-        lines += [f"- `{r['algo']}/{r['env_id']}/{r['seed']}`: {r.get('error', '?')}" for r in failed]
+        for run in failed:
+            log = os.path.relpath(run["path"] / "log.txt", output_dir)
+            lines.append(f"- `{run['algo']}/{run['env_id']}/{run['seed']}`: {run.get('error', '?')} (log: `{log}`)")
+        lines.append("")
+    if incomplete:
+        lines += ["## Incomplete or damaged runs (left out of every table and figure)", ""]
+        lines += [f"- `{os.path.relpath(path, output_dir)}`: {'; '.join(problems)}" for path, problems in incomplete]
         lines.append("")
     report = output_dir / REPORT_FILE
     report.write_text("\n".join(lines))
-    return report
+    return report, incomplete
 
 
 def main(argv: list[str] | None = None) -> None:
     """
-    Entry point of ``sb3-meso report`` / ``python -m sb3_meso.report``.
+    Entry point of ``sb3-meso report`` / ``python -m sb3_meso.experiments.report``.
 
     :param argv: command-line arguments (default: ``sys.argv[1:]``)
     """
     parser = argparse.ArgumentParser(prog="sb3-meso report", description="Markdown report and figures of a compare grid.")
     parser.add_argument("results_dir", help="the folder `sb3-meso compare` wrote")
     parser.add_argument("--output-dir", default=None, help="where to write report.md and figures/ (default: RESULTS_DIR)")
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help="exit with status 1 if any run is incomplete or damaged (it is left out either way)",
+    )
     args = parser.parse_args(argv)
-    print(f"wrote {write_report(args.results_dir, args.output_dir)}")
+    report, incomplete = write_report(args.results_dir, args.output_dir)
+    for path, problems in incomplete:
+        print(f"left out {path}: {'; '.join(problems)}", file=sys.stderr)
+    print(f"wrote {report}")
+    if incomplete and args.strict:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

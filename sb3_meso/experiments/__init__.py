@@ -1,0 +1,8 @@
+"""
+Experiment tooling: grids of algorithms x environments x seeds with the paper's measures, and their reports.
+
+- :mod:`sb3_meso.experiments.store`: the results folder (layout, staging, atomic commit, integrity, lock);
+- :mod:`sb3_meso.experiments.runner`: one run of a grid (the zoo's ``ExperimentManager`` plus the paper's metrics);
+- :mod:`sb3_meso.experiments.compare`: ``sb3-meso compare``, the grid;
+- :mod:`sb3_meso.experiments.report`: ``sb3-meso report``, tables and figures from a results folder.
+"""
