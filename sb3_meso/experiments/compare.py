@@ -241,7 +241,7 @@ def eval_freq_per_env(
                 f"the default --eval-freq {DEFAULT_EVAL_FREQ} exceeds the {budget}-step budget of {env}: "
                 f"evaluating every {eval_freq[env]} steps instead"
             )
-        (console or Console(stderr=True)).print(f"[yellow]warning[/yellow]: {message}", highlight=False)
+        (console or Console(stderr=True)).print(f"[yellow]warning[/yellow]: {message}", highlight=False, soft_wrap=True)
     return eval_freq
 
 
@@ -597,7 +597,7 @@ def main(argv: list[str] | None = None) -> None:
     if errors:
         console.print("sb3-meso compare: nothing was run; fix these first:", highlight=False)
         for error in errors:
-            console.print(f"  - {error}", highlight=False, markup=False)
+            console.print(f"  - {error}", highlight=False, markup=False, soft_wrap=True)
         sys.exit(2)
     cores = available_cores()
     n_workers = args.n_workers or cores
@@ -624,7 +624,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         summary = run_grid(specs, args.results_dir, n_workers, args.backend, args.scheduler_address, console)
     except ResultsFolderBusy as error:
-        console.print(f"sb3-meso compare: {error}", highlight=False, markup=False)
+        console.print(f"sb3-meso compare: {error}", highlight=False, markup=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt as interrupt:
         console.print(
