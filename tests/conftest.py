@@ -1,8 +1,17 @@
+import json
 import os
+import shutil
+from pathlib import Path
 
+import pytest
 import torch as th
+from filelock import FileLock
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+from sb3_meso.experiments import compare
+from sb3_meso.experiments.runner import FAIL_ENV_VAR
+from sb3_meso.experiments.store import RUN_FILE
 
 # Small networks on 2 cores: one torch thread per test process is fastest and keeps pytest-xdist workers apart.
 th.set_num_threads(1)
@@ -45,3 +54,77 @@ def make_fixed_batch(obs_dim: int, action_dim: int, batch: int) -> ReplayBufferS
         dones=(th.rand(batch, 1, generator=gen) < 0.25).float(),
         rewards=th.randn(batch, 1, generator=gen),
     )
+
+
+def assert_trained(model, learn_steps: int) -> None:
+    """``learn`` ran MeSO's update: parameters moved from their initial values, stayed finite, and it logged."""
+    initial = {key: tensor.clone() for key, tensor in model.policy.state_dict().items()}
+    model.learn(learn_steps)
+    assert model._n_updates > 0
+    moved = [key for key, tensor in model.policy.state_dict().items() if not th.equal(tensor, initial[key])]
+    assert any(key.startswith("actor.") for key in moved) and any(key.startswith("critic.") for key in moved)
+    assert all(th.isfinite(tensor).all() for tensor in model.policy.state_dict().values())
+
+
+# --- the tiny compare grid, run once per test session ---------------------------------------------------
+
+ALGOS = ("meso", "ppo")
+ENV = "Pendulum-v1"
+SEEDS = (0, 1)
+N_TIMESTEPS = 300
+EVAL_FREQ = 150
+# PPO's zoo settings for Pendulum collect 4 x 1024 steps per update; shorten its rollouts for a tiny grid.
+TINY_ARGS = [
+    "--algos",
+    *ALGOS,
+    "--envs",
+    ENV,
+    "--seeds",
+    *map(str, SEEDS),
+    "--n-timesteps",
+    str(N_TIMESTEPS),
+    "--eval-freq",
+    str(EVAL_FREQ),
+    "--n-eval-episodes",
+    "1",
+    "--hyperparams",
+    "ppo:n_steps=64",
+    "--n-workers",
+    "2",
+]
+RUN_DIRS = [Path(ENV) / algo / f"seed_{seed}" for algo in ALGOS for seed in SEEDS]
+FAILING = "meso/Pendulum-v1/1"
+
+
+def _run_tiny_grid(results: Path) -> dict[str, object]:
+    """First with one injected crash, then again: ``{"exit_code": ..., "first_info": {run dir: run.json}}``."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv(FAIL_ENV_VAR, FAILING)
+    with pytest.raises(SystemExit) as exc_info:
+        compare.main([*TINY_ARGS, "--results-dir", str(results)])
+    first_info = {str(d): json.loads((results / d / RUN_FILE).read_text()) for d in RUN_DIRS}
+    mp.undo()
+    compare.main([*TINY_ARGS, "--results-dir", str(results)])
+    return {"exit_code": exc_info.value.code, "first_info": first_info}
+
+
+def tiny_grid(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """
+    Run the tiny grid once per test session (shared with test_report.py, and between pytest-xdist workers).
+
+    :return: ``{"dir": results dir, "exit_code": of the first invocation, "first_info": its run.json files}``
+    """
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the session's folder, shared by the workers
+    root = base / "sb3_meso_tiny_grid"
+    with FileLock(str(root) + ".lock"):
+        done = root / "done.json"
+        if not done.is_file():
+            if root.exists():
+                shutil.rmtree(root)
+            root.mkdir(parents=True)
+            done.write_text(json.dumps(_run_tiny_grid(root / "results")))
+        info = json.loads(done.read_text())
+    info["first_info"] = {Path(k): v for k, v in info["first_info"].items()}
+    return {**info, "dir": root / "results"}

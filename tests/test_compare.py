@@ -1,79 +1,16 @@
 """``sb3-meso compare`` on a tiny grid: files, resume, crash reporting, dask backend."""
 
 import json
-import os
 import shutil
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from filelock import FileLock
+from conftest import ALGOS, ENV, EVAL_FREQ, FAIL_ENV_VAR, N_TIMESTEPS, RUN_DIRS, SEEDS, TINY_ARGS, tiny_grid
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 from sb3_meso.experiments import compare
-from sb3_meso.experiments.runner import FAIL_ENV_VAR
 from sb3_meso.experiments.store import RUN_FILE
-
-ALGOS = ("meso", "ppo")
-ENV = "Pendulum-v1"
-SEEDS = (0, 1)
-N_TIMESTEPS = 300
-EVAL_FREQ = 150
-# PPO's zoo settings for Pendulum collect 4 x 1024 steps per update; shorten its rollouts for a tiny grid.
-TINY_ARGS = [
-    "--algos",
-    *ALGOS,
-    "--envs",
-    ENV,
-    "--seeds",
-    *map(str, SEEDS),
-    "--n-timesteps",
-    str(N_TIMESTEPS),
-    "--eval-freq",
-    str(EVAL_FREQ),
-    "--n-eval-episodes",
-    "1",
-    "--hyperparams",
-    "ppo:n_steps=64",
-    "--n-workers",
-    "2",
-]
-RUN_DIRS = [Path(ENV) / algo / f"seed_{seed}" for algo in ALGOS for seed in SEEDS]
-FAILING = "meso/Pendulum-v1/1"
-
-
-def _run_tiny_grid(results: Path) -> dict[str, object]:
-    """First with one injected crash, then again: ``{"exit_code": ..., "first_info": {run dir: run.json}}``."""
-    mp = pytest.MonkeyPatch()
-    mp.setenv(FAIL_ENV_VAR, FAILING)
-    with pytest.raises(SystemExit) as exc_info:
-        compare.main([*TINY_ARGS, "--results-dir", str(results)])
-    first_info = {str(d): json.loads((results / d / RUN_FILE).read_text()) for d in RUN_DIRS}
-    mp.undo()
-    compare.main([*TINY_ARGS, "--results-dir", str(results)])
-    return {"exit_code": exc_info.value.code, "first_info": first_info}
-
-
-def tiny_grid(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
-    """
-    Run the tiny grid once per test session (shared with test_report.py, and between pytest-xdist workers).
-
-    :return: ``{"dir": results dir, "exit_code": of the first invocation, "first_info": its run.json files}``
-    """
-    base = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        base = base.parent  # the session's folder, shared by the workers
-    root = base / "sb3_meso_tiny_grid"
-    with FileLock(str(root) + ".lock"):
-        done = root / "done.json"
-        if not done.is_file():
-            if root.exists():
-                shutil.rmtree(root)
-            root.mkdir(parents=True)
-            done.write_text(json.dumps(_run_tiny_grid(root / "results")))
-        info = json.loads(done.read_text())
-    info["first_info"] = {Path(k): v for k, v in info["first_info"].items()}
-    return {**info, "dir": root / "results"}
 
 
 def _mtimes(results: Path) -> dict[Path, int]:
@@ -217,3 +154,36 @@ def test_dask_backend_gives_the_same_files(tmp_path_factory, tmp_path):
             new = pd.read_csv(results / d / name).drop(columns="wall_time_s", errors="ignore")
             old = pd.read_csv(local / d / name).drop(columns="wall_time_s", errors="ignore")
             pd.testing.assert_frame_equal(new, old)
+
+
+def test_variants_run_beside_their_algorithm_under_their_own_name():
+    errors: list[str] = []
+    variants = compare.parse_variants(
+        ["meso-pathwise=meso:forward_kl_gradient=pathwise", "meso-pathwise=meso:beta=0.5"], ["meso", "sac"], errors
+    )
+    assert errors == [] and variants == {"meso-pathwise": ("meso", {"forward_kl_gradient": "pathwise", "beta": 0.5})}
+    grid = compare.build_grid(
+        ["meso", "sac"],
+        [ENV],
+        {"meso": [0, 1], "sac": [0, 1], "meso-pathwise": [0]},
+        {ENV: 100},
+        {ENV: 50},
+        hyperparams={"meso": {"learning_starts": 10}},
+        variants=variants,
+    )
+    (variant,) = [spec for spec in grid if spec.variant]
+    assert (variant.algo, variant.label, variant.seed) == ("meso", "meso-pathwise", 0)
+    assert variant.relative_dir() == Path(ENV) / "meso-pathwise" / "seed_0"
+    # the base algorithm's overrides, plus the variant's own
+    assert dict(variant.hyperparams) == {"learning_starts": 10, "forward_kl_gradient": "pathwise", "beta": 0.5}
+    assert len(grid) == 5
+
+
+def test_bad_variants_are_listed():
+    errors: list[str] = []
+    compare.parse_variants(["meso=meso:beta=0.5", "nokey", "x=meso:beta=["], ["meso"], errors)
+    assert len(errors) == 3
+    variants = compare.parse_variants(["bad=meso:forward_kl_gradient=bogus", "other=nosuch:x=1"], ["meso"])
+    errors = compare.validate_grid(["meso"], [ENV], {"meso": {}}, variants)
+    assert any("bad: `forward_kl_gradient` must be one of" in e for e in errors)
+    assert any("--variant: unknown algorithm 'nosuch'" in e for e in errors)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch as th
+from conftest import assert_trained
 from stable_baselines3.common.envs import SimpleMultiObsEnv
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import ContinuousCritic
@@ -139,4 +140,4 @@ def test_each_layout_loads_as_itself(tmp_path, ensemble_critic):
 def test_sb3_layout_with_dict_observations():
     env = SimpleMultiObsEnv(random_start=False, discrete_actions=False)
     policy_kwargs = dict(ensemble_critic=False, net_arch=[16])
-    MeSO("MultiInputPolicy", env, learning_starts=20, batch_size=16, policy_kwargs=policy_kwargs).learn(60)
+    assert_trained(MeSO("MultiInputPolicy", env, learning_starts=20, batch_size=16, policy_kwargs=policy_kwargs), 60)

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_compare import RUN_DIRS, tiny_grid
+from conftest import RUN_DIRS, tiny_grid
 
 from sb3_meso.callbacks import EVALUATIONS_FILE
 from sb3_meso.experiments import compare, report

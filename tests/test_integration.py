@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch as th
+from conftest import assert_trained
 from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -55,16 +56,6 @@ def test_save_load_round_trip(tmp_path, use_sde):
     loaded.learn(100, reset_num_timesteps=False)
     assert loaded.num_timesteps == 300
     assert loaded._n_updates == n_updates + 100
-
-
-def assert_trained(model: MeSO, learn_steps: int) -> None:
-    """``learn`` ran MeSO's update: parameters moved from their initial values, stayed finite, and it logged."""
-    initial = {key: tensor.clone() for key, tensor in model.policy.state_dict().items()}
-    model.learn(learn_steps)
-    assert model._n_updates > 0
-    moved = [key for key, tensor in model.policy.state_dict().items() if not th.equal(tensor, initial[key])]
-    assert any(key.startswith("actor.") for key in moved) and any(key.startswith("critic.") for key in moved)
-    assert all(th.isfinite(tensor).all() for tensor in model.policy.state_dict().values())
 
 
 def test_multi_input_policy():

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import ALGOS, ENV, SEEDS, tiny_grid
 from scipy import stats
-from test_compare import ALGOS, ENV, SEEDS, tiny_grid
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
 from sb3_meso.experiments import report
@@ -147,3 +147,48 @@ def test_bootstrap_and_iqm_edge_cases():
     assert all(math.isnan(v) for v in report.bootstrap_ci([1.0]))
     assert report.iqm([5.0, 1.0, 100.0, 3.0, 2.0]) == pytest.approx(10.0 / 3.0)  # middle three: 2, 3, 5
     assert math.isnan(report.iqm([1.0, 2.0, 3.0, 4.0]))
+
+
+def test_claims_table_verdicts(tmp_path):
+    # meso: 5 seeds with higher return and std, lower smoothness; sac: 5 seeds. ppo: 2 seeds (too few).
+    for seed in range(5):
+        _write_run(
+            tmp_path, "Hopper-v5", "meso", seed, [0.0, 50.0, 100.0 + seed], [0.3, 0.2, 0.10 + 0.001 * seed], [-3, -2, -1.0], 1
+        )
+        _write_run(
+            tmp_path,
+            "Hopper-v5",
+            "sac",
+            seed,
+            [0.0, 40.0, 50.0 + seed],
+            [0.3, 0.2, 0.20 + 0.001 * seed],
+            [-3, -2, -1.0 - 0.1 * seed],
+            1,
+        )
+    for seed in range(2):
+        _write_run(tmp_path, "Hopper-v5", "ppo", seed, [0.0, 10.0, 20.0 + seed], [0.3, 0.2, 0.1], [-3, -2, -1.0], 1)
+    report.write_report(tmp_path, claims=[("meso", "sac"), ("meso", "ppo"), ("meso", "td3")])
+    markdown = (tmp_path / report.REPORT_FILE).read_text()
+    section = markdown.split("### meso vs sac")[1].split("###")[0]
+    verdicts = {
+        row.split("|")[2].strip(): row.split("|")[3].strip() for row in section.splitlines() if row.startswith("| Hopper")
+    }
+    assert verdicts["return at least the baseline's (Fig. 4)"] == "**holds**"
+    assert verdicts["consecutive actions smoother (Fig. 5: lower mean abs(a_t - a_(t-1)))"] == "**holds**"
+    # the same std in both (the helper writes 0.5 - 0.1 i): CIs equal, overlapping
+    assert verdicts["policy std above the baseline's (Fig. 6)"] == "**inconclusive**"
+    # sac's control reward -1.0 .. -1.4 against meso's -1.0: meso's CI is the point -1.0, above sac's
+    assert verdicts["control cost lower (Table II: `reward_ctrl` closer to 0)"] == "**holds**"
+    ppo = markdown.split("### meso vs ppo")[1].split("##")[0]
+    assert "too few seeds for a verdict" in ppo and "(5 vs 2 seeds)" in ppo
+    assert "### meso vs td3" not in markdown, "a pair without runs is skipped"
+
+
+def test_claim_verdict_directions():
+    low, high = [1.0, 1.1, 1.2, 1.05, 1.15], [2.0, 2.1, 2.2, 2.05, 2.15]
+    assert report.claim_verdict(high, low, higher=True)[0] == "holds"
+    assert report.claim_verdict(low, high, higher=True)[0] == "contradicted"
+    assert report.claim_verdict(low, high, higher=False)[0] == "holds"
+    assert report.claim_verdict(low, low, higher=True)[0] == "inconclusive"
+    assert report.claim_verdict(low[:4], high, higher=True)[0] == "too few seeds for a verdict"
+    assert report.claim_verdict([math.nan] * 5, high, higher=True)[0] == "n/a"

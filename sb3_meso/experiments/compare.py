@@ -171,6 +171,40 @@ def parse_hyperparams(
     return result
 
 
+def parse_variants(
+    values: Sequence[str] | None, algos: Sequence[str], errors: list[str] | None = None
+) -> dict[str, tuple[str, dict[str, Any]]]:
+    """
+    Parse ``NAME=ALGO:KEY=VALUE`` items: a variant ``NAME`` of algorithm ``ALGO`` with one hyperparameter changed
+    (repeat the item with the same ``NAME`` to change several). A variant runs besides ``--algos``, with the base
+    algorithm's ``--hyperparams`` plus its own, and goes by ``NAME`` in the results folder and the report.
+
+    :param values: the option's items
+    :param algos: the grid's algorithms (a variant may not take one of their names)
+    :param errors: where to append what is wrong (default: raise ``SystemExit`` at the first)
+    :return: ``{name: (algo, {key: value})}``
+    """
+    result: dict[str, tuple[str, dict[str, Any]]] = {}
+    for item in values or ():
+        name, sep, rest = item.partition("=")
+        if not sep or not name or name in algos or "/" in name:
+            message = f"--variant: {item!r} is not NAME=ALGO:KEY=VALUE with a NAME other than --algos {list(algos)}"
+        else:
+            parsed = parse_hyperparams([rest], [rest.partition(":")[0]], errors=[])
+            (algo, overrides), *_ = parsed.items()
+            if not overrides:
+                message = f"--variant: {item!r} is not NAME=ALGO:KEY=VALUE (the value must be valid YAML)"
+            elif name in result and result[name][0] != algo:
+                message = f"--variant: {name!r} is given as a variant of both {result[name][0]!r} and {algo!r}"
+            else:
+                result.setdefault(name, (algo, {}))[1].update(overrides)
+                continue
+        if errors is None:
+            raise SystemExit(message)
+        errors.append(message)
+    return result
+
+
 def _algorithm_classes() -> dict[str, type]:
     from rl_zoo3.utils import ALGOS
 
@@ -193,31 +227,38 @@ def _check_env(env_id: str) -> str | None:
     return None
 
 
-def validate_grid(algos: Sequence[str], envs: Sequence[str], hyperparams: dict[str, dict[str, Any]]) -> list[str]:
+def validate_grid(
+    algos: Sequence[str],
+    envs: Sequence[str],
+    hyperparams: dict[str, dict[str, Any]],
+    variants: dict[str, tuple[str, dict[str, Any]]] | None = None,
+) -> list[str]:
     """
-    Everything wrong with a grid's algorithms, environments and hyperparameter overrides, found before any run
-    starts: unknown algorithms, unregistered environment ids (with the registry's "did you mean"), keys that the
+    Everything wrong with a grid's algorithms, variants, environments and hyperparameter overrides, found before any
+    run starts: unknown algorithms, unregistered environment ids (with the registry's "did you mean"), keys that the
     algorithm's constructor does not take, and MeSO values that MeSO's own checks refuse.
 
     :return: one message per problem (empty when the grid is valid)
     """
     errors = []
     classes = _algorithm_classes()
-    for algo in algos:
+    variants = variants or {}
+    for option, algo in [*(("--algos", a) for a in algos), *(("--variant", a) for a, _ in variants.values())]:
         if algo not in classes:
-            errors.append(f"--algos: unknown algorithm {algo!r} (known: {', '.join(sorted(classes))})")
+            errors.append(f"{option}: unknown algorithm {algo!r} (known: {', '.join(sorted(classes))})")
     errors += [error for env_id in envs if (error := _check_env(env_id)) is not None]
-    for algo, overrides in hyperparams.items():
+    variant_overrides = {name: (algo, {**hyperparams.get(algo, {}), **own}) for name, (algo, own) in variants.items()}
+    for label, (algo, overrides) in {**{a: (a, o) for a, o in hyperparams.items()}, **variant_overrides}.items():
         if algo not in classes or not overrides:
             continue
         accepted = set(inspect.signature(classes[algo].__init__).parameters) - {"self", "env"}
         unknown = sorted(set(overrides) - accepted - ZOO_KEYS)
         if unknown:
-            errors.append(f"--hyperparams: {algo} does not take {', '.join(map(repr, unknown))}")
+            errors.append(f"--hyperparams: {label} ({algo}) does not take {', '.join(map(repr, unknown))}")
         check = getattr(classes[algo], "check_parameters", None)
         if check is not None:
-            errors += [f"--hyperparams: {algo}: {message}" for message in check(**overrides)]
-    return errors
+            errors += [f"--hyperparams: {label}: {message}" for message in check(**overrides)]
+    return sorted(set(errors), key=errors.index)
 
 
 def eval_freq_per_env(
@@ -257,6 +298,7 @@ def build_grid(
     save_model: bool = True,
     tensorboard: bool = False,
     device: str = "auto",
+    variants: dict[str, tuple[str, dict[str, Any]]] | None = None,
 ) -> list[RunSpec]:
     """
     The grid's runs, most expensive first (so the last runs of a parallel grid are short ones).
@@ -272,9 +314,16 @@ def build_grid(
     :param save_model: save each trained model
     :param tensorboard: write TensorBoard logs
     :param device: torch device
+    :param variants: ``{name: (algo, hyperparameter overrides)}`` (see :func:`parse_variants`), run with the base
+        algorithm's overrides plus their own, and the seeds ``seeds[name]`` (default: the base algorithm's)
     :return: the runs
     """
     hyperparams = hyperparams or {}
+    cells = [(algo, "", hyperparams.get(algo, {}), seeds[algo]) for algo in algos]
+    cells += [
+        (algo, name, {**hyperparams.get(algo, {}), **own}, seeds.get(name, seeds.get(algo, [])))
+        for name, (algo, own) in (variants or {}).items()
+    ]
     specs = [
         RunSpec(
             algo=algo,
@@ -284,14 +333,15 @@ def build_grid(
             eval_freq=eval_freq[env],
             n_eval_episodes=n_eval_episodes,
             n_threads=n_threads,
-            hyperparams=tuple(sorted(hyperparams.get(algo, {}).items())),
+            hyperparams=tuple(sorted(overrides.items())),
             save_model=save_model,
             tensorboard=tensorboard,
             device=device,
+            variant=variant,
         )
         for env in envs
-        for algo in algos
-        for seed in seeds[algo]
+        for algo, variant, overrides, cell_seeds in cells
+        for seed in cell_seeds
     ]
 
     return sorted(specs, key=estimated_cost, reverse=True)
@@ -376,8 +426,8 @@ def _outcome(store: ResultsStore, spec: RunSpec, exitcode: int | None, started: 
     What became of a run whose process has ended: the ``run.json`` it committed (even if it died just after), or a
     failure record of its death, committed with whatever log it left.
     """
-    staging = store.staging_dir(spec.env_id, spec.algo, spec.seed)
-    stored = store.read(spec.env_id, spec.algo, spec.seed)
+    staging = store.staging_dir(*spec.key)
+    stored = store.read(*spec.key)
     committed = not staging.exists() and stored is not None and stored.info is not None
     if committed and (stored.path / RUN_FILE).stat().st_mtime >= started:
         return stored.info
@@ -385,7 +435,7 @@ def _outcome(store: ResultsStore, spec: RunSpec, exitcode: int | None, started: 
     info = {**base_info(spec), "error": error, "exit_code": exitcode}
     if (staging / LOG_FILE).exists():
         info["log"] = LOG_FILE
-    return store.record_failure(spec.env_id, spec.algo, spec.seed, info)
+    return store.record_failure(*spec.key, info)
 
 
 def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
@@ -434,7 +484,7 @@ def _run_processes(
 
 def _settings_mismatch(store: ResultsStore, spec: RunSpec) -> dict[str, tuple[Any, Any]]:
     """Settings of a finished run that differ from ``spec`` (a grid must not mix budgets or hyperparameters)."""
-    stored = store.read(spec.env_id, spec.algo, spec.seed)
+    stored = store.read(*spec.key)
     recorded = (stored.info or {}).get("spec") if stored is not None and stored.ok else None
     if recorded is None:
         return {}
@@ -479,13 +529,13 @@ def run_grid(
             )
         todo = []
         for spec in specs:
-            stored = store.read(spec.env_id, spec.algo, spec.seed)
+            stored = store.read(*spec.key)
             if stored is not None and stored.ok:
                 summary.skipped.append(spec)
                 continue
             if stored is not None and stored.problems:
                 console.print(f"redoing {spec.name}: {'; '.join(stored.problems)}", highlight=False)
-            store.discard_staging(spec.env_id, spec.algo, spec.seed)
+            store.discard_staging(*spec.key)
             todo.append(spec)
         with _Reporter(todo, len(summary.skipped), console) as reporter:
             if todo and backend == "local":
@@ -524,11 +574,11 @@ def _run_dask(
                 spec = futures[future]
                 try:
                     info, files = future.result()
-                    store.write_files(spec.env_id, spec.algo, spec.seed, files)
-                    info = store.commit(spec.env_id, spec.algo, spec.seed, info)
+                    store.write_files(*spec.key, files)
+                    info = store.commit(*spec.key, info)
                 except Exception as error:  # the worker died, or its files could not be stored
                     failure = {**base_info(spec), "error": f"{type(error).__name__}: {error}"}
-                    info = store.record_failure(spec.env_id, spec.algo, spec.seed, failure)
+                    info = store.record_failure(*spec.key, failure)
                 _record(summary, reporter, spec, info)
     finally:
         if cluster is not None:
@@ -567,6 +617,13 @@ def make_parser() -> argparse.ArgumentParser:
         metavar="ALGO:KEY=VALUE",
         help="override a zoo hyperparameter for one algorithm, e.g. td3:learning_starts=1000 (value read as YAML)",
     )
+    parser.add_argument(
+        "--variant",
+        nargs="+",
+        metavar="NAME=ALGO:KEY=VALUE",
+        help="also run a variant NAME of ALGO with KEY changed, e.g. meso-pathwise=meso:forward_kl_gradient=pathwise "
+        "(repeat with the same NAME to change several keys); it has ALGO's --hyperparams plus its own",
+    )
     parser.add_argument("--results-dir", default="benchmarks/results/grid", help="output folder (default: %(default)s)")
     parser.add_argument("--n-workers", type=int, default=None, help="parallel runs (default: one per core)")
     parser.add_argument(
@@ -593,7 +650,8 @@ def main(argv: list[str] | None = None) -> None:
     console = Console()
     errors: list[str] = []
     hyperparams = parse_hyperparams(args.hyperparams, args.algos, errors)
-    errors += validate_grid(args.algos, args.envs, hyperparams)
+    variants = parse_variants(args.variant, args.algos, errors)
+    errors += validate_grid(args.algos, args.envs, hyperparams, variants)
     if errors:
         console.print("sb3-meso compare: nothing was run; fix these first:", highlight=False)
         for error in errors:
@@ -606,7 +664,7 @@ def main(argv: list[str] | None = None) -> None:
     specs = build_grid(
         algos=args.algos,
         envs=args.envs,
-        seeds=parse_algo_seeds(args.algo_seeds, args.algos, args.seeds),
+        seeds=parse_algo_seeds(args.algo_seeds, [*args.algos, *variants], args.seeds),
         n_timesteps=n_timesteps,
         eval_freq=eval_freq_per_env(args.eval_freq, args.envs, n_timesteps),
         n_eval_episodes=args.n_eval_episodes,
@@ -615,9 +673,11 @@ def main(argv: list[str] | None = None) -> None:
         save_model=not args.no_save_models,
         tensorboard=args.tensorboard,
         device=args.device,
+        variants=variants,
     )
     console.print(
-        f"{len(specs)} runs ({len(args.algos)} algos x {len(args.envs)} envs x seeds), backend {args.backend}, "
+        f"{len(specs)} runs ({len(args.algos) + len(variants)} algos and variants x {len(args.envs)} envs x seeds), "
+        f"backend {args.backend}, "
         f"{n_workers} workers x {n_threads} torch threads, results in {args.results_dir}",
         highlight=False,
     )
@@ -640,7 +700,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     store = ResultsStore(args.results_dir)
     for spec, error in summary.failed:
-        log = store.run_dir(spec.env_id, spec.algo, spec.seed) / LOG_FILE
+        log = store.run_dir(*spec.key) / LOG_FILE
         console.print(f"[red]FAILED[/red] {spec.name}: {error} (log: {log})")
     if summary.failed:
         sys.exit(1)

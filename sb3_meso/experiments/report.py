@@ -23,6 +23,7 @@ import os
 import sys
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -119,7 +120,9 @@ def load_runs(
         if not stored.ok:
             incomplete.append((stored.path, stored.problems))
             continue
-        info = {**stored.info, "path": stored.path}
+        # A variant (e.g. meso-pathwise) goes by its own name; "zoo_algo" keeps the algorithm it runs
+        info = {**stored.info, "path": stored.path, "zoo_algo": stored.info["algo"]}
+        info["algo"] = stored.info.get("variant") or stored.info["algo"]
         try:
             info["evaluations"] = pd.read_csv(stored.path / EVALUATIONS_FILE)
             diffs_file = stored.path / ACTION_DIFFS_FILE
@@ -175,33 +178,97 @@ def _num(value: float, fmt: str) -> str:
     return "n/a" if value is None or math.isnan(value) else format(value, fmt)
 
 
-def _verdict(table: pd.DataFrame) -> str:
-    """One sentence comparing MeSO with SAC on one env, from the table's numbers."""
-    by_algo = {row.algo: row for row in table.itertuples()}
-    if "meso" not in by_algo or "sac" not in by_algo:
-        return ""
-    meso, sac = by_algo["meso"], by_algo["sac"]
-    overlap = not (meso.ci_low > sac.ci_high or sac.ci_low > meso.ci_high)
-    if any(math.isnan(v) for v in (meso.ci_low, sac.ci_low)):
-        verdict = "no CI (too few seeds)"
-    elif overlap:
-        verdict = "the 95% CIs overlap: no significant difference"
-    else:
-        verdict = (
-            "MeSO is better (CIs disjoint)"
-            if meso.final_return_mean > sac.final_return_mean
-            else "SAC is better (CIs disjoint)"
-        )
-    text = f"MeSO vs SAC, final return {meso.final_return_mean:.1f} vs {sac.final_return_mean:.1f}: {verdict}."
-    if not (math.isnan(meso.action_smoothness) or math.isnan(sac.action_smoothness)):
-        smoother = "smoother" if meso.action_smoothness < sac.action_smoothness else "less smooth"
-        text += (
-            f" Action smoothness {meso.action_smoothness:.4f} vs {sac.action_smoothness:.4f}: MeSO's actions are {smoother}."
-        )
-    if not (math.isnan(meso.ctrl_reward) or math.isnan(sac.ctrl_reward)):
-        cheaper = "cheaper" if meso.ctrl_reward > sac.ctrl_reward else "more expensive"
-        text += f" Control reward {meso.ctrl_reward:.4f} vs {sac.ctrl_reward:.4f}: MeSO's actions are {cheaper}."
-    return text
+@dataclass(frozen=True)
+class Claim:
+    """
+    A measurable claim of the paper: algorithm A's per-seed ``measure`` is higher (or lower) than B's.
+
+    :param text: the claim, with the paper's figure or table
+    :param measure: key of :func:`seed_measures`
+    :param higher: whether the claim is that A's value is higher
+    """
+
+    text: str
+    measure: str
+    higher: bool
+
+
+CLAIMS = (
+    Claim("return at least the baseline's (Fig. 4)", "final_return", higher=True),
+    Claim("consecutive actions smoother (Fig. 5: lower mean abs(a_t - a_(t-1)))", "action_smoothness", higher=False),
+    Claim("control cost lower (Table II: `reward_ctrl` closer to 0)", "ctrl_reward", higher=True),
+    Claim("policy std above the baseline's (Fig. 6)", "policy_std", higher=True),
+    Claim(
+        "Q estimates less spiky (Fig. 7: lower std of the changes of Qmin between evaluations)", "q_spikiness", higher=False
+    ),
+)
+CLAIM_MIN_SEEDS = 5
+
+
+def seed_measures(run: dict[str, Any]) -> dict[str, float]:
+    """
+    One run's value of each claim's measure: the last evaluation's return, action smoothness, control reward and
+    policy std, and the Q spikiness, the standard deviation of the changes of the replay batch's mean ``Qmin``
+    from one evaluation to the next over training (a spike is a large jump; a steady rise is not).
+    """
+    evaluations = run["evaluations"]
+    final = evaluations.iloc[-1]
+    q_changes = np.diff(evaluations["q_min_mean"].dropna().to_numpy(dtype=np.float64))
+    return {
+        "final_return": float(final["mean_return"]),
+        "action_smoothness": float(final["action_smoothness"]),
+        "ctrl_reward": float(final["ctrl_reward"]),
+        "policy_std": float(final["policy_std"]),
+        "q_spikiness": float(np.std(q_changes)) if len(q_changes) >= 2 else math.nan,
+    }
+
+
+def claim_verdict(values_a: Sequence[float], values_b: Sequence[float], higher: bool) -> tuple[str, str]:
+    """
+    ``holds`` (95% bootstrap CIs over seeds separate in the claimed direction), ``contradicted`` (they separate the
+    other way) or ``inconclusive`` (they overlap); ``too few seeds for a verdict`` below ``CLAIM_MIN_SEEDS`` seeds
+    on either side, ``n/a`` when a measure is missing.
+
+    :return: the verdict and the numbers behind it
+    """
+    a = [v for v in values_a if not math.isnan(v)]
+    b = [v for v in values_b if not math.isnan(v)]
+    if not a or not b:
+        return "n/a", "not measured"
+    (low_a, high_a), (low_b, high_b) = bootstrap_ci(a), bootstrap_ci(b)
+    numbers = (
+        f"{np.mean(a):.4g} [{_num(low_a, '.4g')}, {_num(high_a, '.4g')}] vs "
+        f"{np.mean(b):.4g} [{_num(low_b, '.4g')}, {_num(high_b, '.4g')}] ({len(a)} vs {len(b)} seeds)"
+    )
+    if min(len(a), len(b)) < CLAIM_MIN_SEEDS:
+        return "too few seeds for a verdict", numbers
+    if low_a > high_b:
+        return ("holds" if higher else "contradicted"), numbers
+    if high_a < low_b:
+        return ("contradicted" if higher else "holds"), numbers
+    return "inconclusive", numbers
+
+
+def claims_table(runs: Sequence[dict[str, Any]], algo: str, baseline: str) -> list[str]:
+    """The claims section's Markdown lines for ``algo`` against ``baseline``, one table row per task and claim."""
+    lines = [
+        f"### {algo} vs {baseline}",
+        "",
+        f"| task | claim | verdict | mean [95% CI], {algo} vs {baseline} |",
+        "| --- | --- | --- | --- |",
+    ]
+    for env in sorted({r["env_id"] for r in runs}):
+        env_runs = [r for r in runs if r["env_id"] == env]
+        group = {name: [seed_measures(r) for r in env_runs if r["algo"] == name] for name in (algo, baseline)}
+        if not group[algo] or not group[baseline]:
+            lines.append(f"| {env} | (all) | n/a | no finished runs of {algo if not group[algo] else baseline} |")
+            continue
+        steps = max(int(r["evaluations"]["timesteps"].iloc[-1]) for r in env_runs if r["algo"] in (algo, baseline))
+        for claim in CLAIMS:
+            values = {name: [m[claim.measure] for m in measures] for name, measures in group.items()}
+            verdict, numbers = claim_verdict(values[algo], values[baseline], claim.higher)
+            lines.append(f"| {env} ({steps} steps) | {claim.text} | **{verdict}** | {numbers} |")
+    return [*lines, ""]
 
 
 def markdown_table(table: pd.DataFrame) -> str:
@@ -311,13 +378,16 @@ def _plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
 
 
 def write_report(
-    results_dir: str | os.PathLike, output_dir: str | os.PathLike | None = None
+    results_dir: str | os.PathLike,
+    output_dir: str | os.PathLike | None = None,
+    claims: Sequence[tuple[str, str]] = (("meso", "sac"),),
 ) -> tuple[Path, list[tuple[Path, list[str]]]]:
     """
     Write ``report.md``, ``summary.csv`` and the figures.
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
     :param output_dir: where to write (default: ``results_dir``)
+    :param claims: ``(algorithm, baseline)`` pairs whose claims table to write (pairs without runs are skipped)
     :return: the path of ``report.md``, and the runs left out as incomplete or damaged (folder, reasons)
     """
     results_dir = Path(results_dir)
@@ -372,10 +442,21 @@ def write_report(
     for env in table["env"].unique():
         env_table = table[table["env"] == env]
         lines += [f"## {env}", "", markdown_table(env_table), ""]
-        verdict = _verdict(env_table)
-        if verdict:
-            lines += [verdict, ""]
         lines += [f"![{env}: consecutive action differences]({rel}/{heatmap_file(env)})", ""]
+    present = {r["algo"] for r in runs}
+    pairs = [(a, b) for a, b in claims if a in present and b in present]
+    if pairs:
+        lines += [
+            "## The paper's claims",
+            "",
+            f"Each claim per task: **holds** when the 95% bootstrap CIs over seeds separate in the claimed direction, "
+            f"**contradicted** when they separate the other way, **inconclusive** when they overlap; below "
+            f"{CLAIM_MIN_SEEDS} seeds per side the numbers are shown with no verdict. Measured at the last evaluation "
+            "(Q spikiness: over all evaluations), at the steps shown, which may be far below the paper's 1M.",
+            "",
+        ]
+        for algo, baseline in pairs:
+            lines += claims_table(runs, algo, baseline)
     lines += [
         "## Figures",
         "",
@@ -411,12 +492,25 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("results_dir", help="the folder `sb3-meso compare` wrote")
     parser.add_argument("--output-dir", default=None, help="where to write report.md and figures/ (default: RESULTS_DIR)")
     parser.add_argument(
+        "--claims",
+        nargs="+",
+        default=["meso:sac"],
+        metavar="ALGO:BASELINE",
+        help="pairs whose claims table to write (default: %(default)s); names as in the report, variants included",
+    )
+    parser.add_argument(
         "--strict",
         action="store_true",
         help="exit with status 1 if any run is incomplete or damaged (it is left out either way)",
     )
     args = parser.parse_args(argv)
-    report, incomplete = write_report(args.results_dir, args.output_dir)
+    pairs = []
+    for item in args.claims:
+        algo, sep, baseline = item.partition(":")
+        if not sep or not algo or not baseline:
+            parser.error(f"--claims: {item!r} is not ALGO:BASELINE")
+        pairs.append((algo, baseline))
+    report, incomplete = write_report(args.results_dir, args.output_dir, pairs)
     for path, problems in incomplete:
         print(f"left out {path}: {'; '.join(problems)}", file=sys.stderr)
     print(f"wrote {report}")

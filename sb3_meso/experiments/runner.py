@@ -47,6 +47,8 @@ class RunSpec:
     :param save_model: save the trained model with the zoo's ``save_trained_model``
     :param tensorboard: also write TensorBoard logs under ``tb/`` (needs the ``tensorboard`` package)
     :param device: torch device
+    :param variant: the name the run goes by in the results folder and the report (default: ``algo``): a variant of
+        an algorithm with its own hyperparameters, e.g. ``meso-pathwise``
     """
 
     algo: str
@@ -60,15 +62,26 @@ class RunSpec:
     save_model: bool = True
     tensorboard: bool = False
     device: str = "auto"
+    variant: str = ""
+
+    @property
+    def label(self) -> str:
+        """The name of the run's algorithm or variant in the results folder and the report."""
+        return self.variant or self.algo
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        """``(env_id, label, seed)``: where the run lives in a :class:`~sb3_meso.experiments.store.ResultsStore`."""
+        return self.env_id, self.label, self.seed
 
     @property
     def name(self) -> str:
-        """``algo/env/seed``, as printed in progress and failure reports."""
-        return f"{self.algo}/{self.env_id}/{self.seed}"
+        """``label/env/seed``, as printed in progress and failure reports."""
+        return f"{self.label}/{self.env_id}/{self.seed}"
 
     def relative_dir(self) -> Path:
         """Folder of this run relative to the results folder."""
-        return Path(self.env_id) / self.algo / f"seed_{self.seed}"
+        return Path(self.env_id) / self.label / f"seed_{self.seed}"
 
 
 # The settings that make two runs of the same algo/env/seed different experiments.
@@ -108,7 +121,7 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     if os.environ.get(FAIL_ENV_VAR) == spec.name:
         raise RuntimeError(f"failure injected by {FAIL_ENV_VAR}={spec.name}")
 
-    args = argparse.Namespace(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)})
+    args = argparse.Namespace(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name != "variant"})
     exp_manager = ExperimentManager(
         args,
         spec.algo,
@@ -215,8 +228,8 @@ def run_in_process(spec: RunSpec, results_dir: str, parent_pid: int) -> None:
     """
     _exit_with_parent(parent_pid)
     store = ResultsStore(results_dir)
-    staging = store.begin(spec.env_id, spec.algo, spec.seed)
-    store.commit(spec.env_id, spec.algo, spec.seed, execute_run(spec, staging))
+    staging = store.begin(*spec.key)
+    store.commit(*spec.key, execute_run(spec, staging))
 
 
 def run_remote(spec: RunSpec) -> tuple[dict[str, Any], dict[str, bytes]]:
