@@ -254,7 +254,8 @@ def validate_grid(
         accepted = set(inspect.signature(classes[algo].__init__).parameters) - {"self", "env"}
         unknown = sorted(set(overrides) - accepted - ZOO_KEYS)
         if unknown:
-            errors.append(f"--hyperparams: {label} ({algo}) does not take {', '.join(map(repr, unknown))}")
+            which = label if label == algo else f"{label} ({algo})"
+            errors.append(f"--hyperparams: {which} does not take {', '.join(map(repr, unknown))}")
         check = getattr(classes[algo], "check_parameters", None)
         if check is not None:
             errors += [f"--hyperparams: {label}: {message}" for message in check(**overrides)]
