@@ -667,11 +667,12 @@ class MeSO(SAC):
             stats["ent_coef_loss"].append(ent_coef_loss.detach())
         stats["ent_coef"].append(ent_coef)
         stats["alpha_prime"].append(alpha_prime)
-        stats["critic_loss"].append(critic_loss_value)
-        stats["actor_loss"].append(actor_loss_value)
+        # Copies: compiled CUDA graphs (mode "reduce-overhead") reuse their outputs' memory at the next call
+        stats["critic_loss"].append(critic_loss_value.clone())
+        stats["actor_loss"].append(actor_loss_value.clone())
         for key in ("q_mean", "policy_std", "ratio_mean", "ratio_clip_fraction"):
             if key in terms:
-                stats[key].append(terms[key])
+                stats[key].append(terms[key].clone())
 
     def _critic_parameters_require_grad(self, requires_grad: bool) -> None:
         for param_group in self.critic.optimizer.param_groups:
