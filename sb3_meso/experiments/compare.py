@@ -648,7 +648,8 @@ def main(argv: list[str] | None = None) -> None:
     :param argv: command-line arguments (default: ``sys.argv[1:]``)
     """
     args = make_parser().parse_args(argv)
-    console = Console()
+    # soft_wrap: lines are not cut at 80 columns when the output goes to a file (a grid's log)
+    console = Console(soft_wrap=True)
     errors: list[str] = []
     hyperparams = parse_hyperparams(args.hyperparams, args.algos, errors)
     variants = parse_variants(args.variant, args.algos, errors)
