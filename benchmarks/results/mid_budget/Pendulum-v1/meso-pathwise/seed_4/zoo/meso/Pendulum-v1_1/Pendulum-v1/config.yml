@@ -1,0 +1,19 @@
+!!python/object/apply:collections.OrderedDict
+- - - alpha_prime_schedule
+    - linear
+  - - alpha_prime_weight
+    - 1.0
+  - - beta
+    - 0.7
+  - - forward_kl_gradient
+    - pathwise
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 1000
+  - - n_ratio_samples
+    - 2
+  - - n_timesteps
+    - 20000
+  - - policy
+    - MlpPolicy
