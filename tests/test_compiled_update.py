@@ -8,7 +8,7 @@ import torch as th
 import torch._dynamo
 from conftest import RecordingLogger, make_fixed_batch
 
-import sb3_meso.meso.meso as meso_module
+import sb3_meso.common.mixin as mixin_module
 from sb3_meso import MeSO
 
 # Small networks: compilation takes a few seconds per model on 2 cores, the comparison does not need 256 units.
@@ -99,7 +99,7 @@ def failing_compile(loss, device):
 
 
 def test_compilation_failure_falls_back_to_eager_with_one_warning(monkeypatch):
-    monkeypatch.setattr(meso_module, "compile_loss", failing_compile)
+    monkeypatch.setattr(mixin_module, "compile_loss", failing_compile)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         fallen_back, eager = train_pair(monkeypatch)

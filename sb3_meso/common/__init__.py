@@ -1,0 +1,1 @@
+"""What MeSO's algorithm classes share."""
