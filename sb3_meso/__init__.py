@@ -1,4 +1,6 @@
 from sb3_meso.meso import MeSO
+from sb3_meso.meso_crossq import MeSOCrossQ
+from sb3_meso.meso_tqc import MeSOTQC
 from sb3_meso.version import __version__
 
-__all__ = ["MeSO", "__version__"]
+__all__ = ["MeSO", "MeSOCrossQ", "MeSOTQC", "__version__"]

@@ -10,7 +10,8 @@ training and once at its end) it runs deterministic episodes on a separate evalu
 - ``ctrl_reward``: the per-episode sum of ``info["reward_ctrl"]``, averaged over episodes (Table II; NaN when the env
   does not provide it),
 - ``policy_std``: mean std of the Gaussian policy over a batch of states (Fig. 6; NaN for deterministic policies),
-- ``q_min_mean``: mean ``min_j Q_j(s, a)`` over a replay batch ``(s, a)`` (Fig. 7; NaN without twin/continuous critics).
+- ``q_min_mean``: mean ``min_j Q_j(s, a)`` over a replay batch ``(s, a)`` (Fig. 7; NaN without twin/continuous critics;
+  for a quantile critic such as TQC's, ``Q_j`` is the mean of critic ``j``'s quantiles).
 
 For off-policy algorithms the batch of states is a replay batch; for on-policy ones (no replay buffer) it is the
 states visited in the evaluation episodes. Replay samples are drawn with the global NumPy RNG saved and restored, so
@@ -146,9 +147,10 @@ def policy_std(model: BaseAlgorithm, observations: Any) -> float:
 
 def mean_q_min(model: BaseAlgorithm, observations: Any, actions: th.Tensor) -> float:
     """
-    Mean over a batch of ``Qmin(s, a) = min_j Q_j(s, a)`` (twin critics; a single critic gives its own value).
+    Mean over a batch of ``Qmin(s, a) = min_j Q_j(s, a)`` (twin critics; a single critic gives its own value). For a
+    quantile critic (TQC's, output ``(batch, n_critics, n_quantiles)``), ``Q_j`` is the mean of critic ``j``'s quantiles.
 
-    :param model: an SB3 model with a continuous critic (SAC, MeSO, TD3, DDPG)
+    :param model: an SB3 model with a continuous critic (SAC, MeSO, TD3, DDPG, TQC, CrossQ)
     :param observations: batch of observations (tensor or dict of tensors) on the model's device
     :param actions: the batch's actions, as stored in the replay buffer (scaled to [-1, 1] for Box actions)
     :return: the mean of ``Qmin``; NaN when the policy has no such critic
@@ -157,7 +159,8 @@ def mean_q_min(model: BaseAlgorithm, observations: Any, actions: th.Tensor) -> f
     if critic is None or not hasattr(critic, "n_critics"):
         return math.nan
     with th.no_grad():
-        q_values = th.cat(critic(observations, actions), dim=1)
+        output = critic(observations, actions)
+        q_values = output.mean(dim=2) if isinstance(output, th.Tensor) else th.cat(output, dim=1)
         return float(q_values.min(dim=1).values.mean().item())
 
 
@@ -278,7 +281,13 @@ class PaperMetricsCallback(BaseCallback):
         batch = _state_batch(model, batch_size)
         if batch is not None:
             observations, actions = batch
-            return policy_std(model, observations), mean_q_min(model, observations, actions)
+            # Evaluation mode, so that batch norm (CrossQ's) neither uses nor updates batch statistics here
+            training = model.policy.training
+            model.policy.set_training_mode(False)
+            try:
+                return policy_std(model, observations), mean_q_min(model, observations, actions)
+            finally:
+                model.policy.set_training_mode(training)
         if getattr(model, "replay_buffer", None) is not None:
             return math.nan, math.nan  # off-policy, but nothing stored yet
         if isinstance(visited[0], dict):

@@ -1,7 +1,8 @@
 """
-RL Zoo integration: register MeSO as ``--algo meso`` in `rl_zoo3 <https://github.com/DLR-RM/rl-baselines3-zoo>`_.
+RL Zoo integration: register MeSO as ``--algo meso`` (and ``meso_tqc``, ``meso_crossq``) in
+`rl_zoo3 <https://github.com/DLR-RM/rl-baselines3-zoo>`_.
 
-:func:`register_meso_in_zoo` adds ``meso`` to every table the zoo looks algorithms up in
+:func:`register_meso_in_zoo` adds the three to every table the zoo looks algorithms up in
 (``rl_zoo3.utils.ALGOS``, shared by ``train``, ``enjoy``, ``exp_manager``, ``record_video``...,
 and the hyperparameter sampler/converter tables of ``rl_zoo3.hyperparams_opt``), and registers the
 PyBullet tasks of the paper when ``pybullet-envs-gymnasium`` (extra ``sb3-meso[pybullet]``) is installed.
@@ -18,8 +19,12 @@ import gymnasium as gym
 import optuna
 
 from sb3_meso.meso import MeSO
+from sb3_meso.meso_crossq import MeSOCrossQ
+from sb3_meso.meso_tqc import MeSOTQC
 
 ALGO_NAME = "meso"
+# The zoo names of MeSO's classes; each has its hyperparameter file ``hyperparams/<name>.yml``.
+MESO_ALGOS: dict[str, type] = {ALGO_NAME: MeSO, "meso_tqc": MeSOTQC, "meso_crossq": MeSOCrossQ}
 PYBULLET_EXTRA = "sb3-meso[pybullet]"
 # The two Roboschool Flagrun tasks of the paper, provided today by pybullet-envs-gymnasium (Table I).
 PYBULLET_ENV_IDS = ("HumanoidFlagrunBulletEnv-v0", "HumanoidFlagrunHarderBulletEnv-v0")
@@ -29,20 +34,23 @@ PYBULLET_ENV_IDS = ("HumanoidFlagrunBulletEnv-v0", "HumanoidFlagrunHarderBulletE
 _ZOO_ALGOS_MODULES = ("rl_zoo3.utils", "rl_zoo3", "rl_zoo3.exp_manager", "rl_zoo3.train")
 
 
-def meso_hyperparams_path() -> Path:
+def meso_hyperparams_path(algo: str = ALGO_NAME) -> Path:
     """
-    Path of the shipped zoo hyperparameter file ``meso.yml``.
+    Path of the shipped zoo hyperparameter file of one of MeSO's classes (``meso.yml``, ``meso_tqc.yml``, ...).
 
-    Wheels ship it as package data (``sb3_meso/hyperparams/meso.yml``); a source checkout
-    keeps it in the repository's ``hyperparams/`` folder (the same two places ``rl_zoo3`` looks for its own files).
+    Wheels ship them as package data (``sb3_meso/hyperparams/``); a source checkout keeps them in the repository's
+    ``hyperparams/`` folder (the same two places ``rl_zoo3`` looks for its own files).
 
-    :return: path of ``meso.yml``
+    :param algo: ``"meso"``, ``"meso_tqc"`` or ``"meso_crossq"``
+    :return: path of ``<algo>.yml``
     """
+    if algo not in MESO_ALGOS:
+        raise ValueError(f"{algo!r} is not one of MeSO's algorithms {sorted(MESO_ALGOS)}")
     package_dir = Path(__file__).resolve().parent
-    packaged = package_dir / "hyperparams" / "meso.yml"
+    packaged = package_dir / "hyperparams" / f"{algo}.yml"
     if packaged.is_file():
         return packaged
-    return package_dir.parent / "hyperparams" / "meso.yml"
+    return package_dir.parent / "hyperparams" / f"{algo}.yml"
 
 
 def default_conf_file(algo: str) -> str | None:
@@ -50,10 +58,19 @@ def default_conf_file(algo: str) -> str | None:
     Hyperparameter file to use for ``algo`` when the user passes no ``--conf-file``.
 
     :param algo: the zoo's ``--algo`` value
-    :return: the path of the shipped ``meso.yml`` for ``"meso"``,
+    :return: the path of the shipped ``<algo>.yml`` for MeSO's algorithms,
         ``None`` for every other algorithm (the zoo then uses its own ``hyperparams/<algo>.yml``)
     """
-    return str(meso_hyperparams_path()) if algo == ALGO_NAME else None
+    return str(meso_hyperparams_path(algo)) if algo in MESO_ALGOS else None
+
+
+def _add_meso_params(trial: optuna.Trial, hyperparams: dict[str, Any]) -> dict[str, Any]:
+    """MeSO's own parameters, sampled on top of a parent algorithm's sampled ``hyperparams``."""
+    hyperparams["beta"] = trial.suggest_float("beta", 0.0, 1.0)
+    hyperparams["alpha_prime_weight"] = trial.suggest_categorical("alpha_prime_weight", [0.0, 0.5, 1.0, 3.0, 7.0, 10.0])
+    hyperparams["n_ratio_samples"] = trial.suggest_categorical("n_ratio_samples", [2, 4, 8])
+    hyperparams["forward_kl_gradient"] = trial.suggest_categorical("forward_kl_gradient", ["score", "pathwise"])
+    return hyperparams
 
 
 def sample_meso_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
@@ -68,12 +85,23 @@ def sample_meso_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     """
     from rl_zoo3.hyperparams_opt import sample_sac_params
 
-    hyperparams = sample_sac_params(trial, n_actions, n_envs, additional_args)
-    hyperparams["beta"] = trial.suggest_float("beta", 0.0, 1.0)
-    hyperparams["alpha_prime_weight"] = trial.suggest_categorical("alpha_prime_weight", [0.0, 0.5, 1.0, 3.0, 7.0, 10.0])
-    hyperparams["n_ratio_samples"] = trial.suggest_categorical("n_ratio_samples", [2, 4, 8])
-    hyperparams["forward_kl_gradient"] = trial.suggest_categorical("forward_kl_gradient", ["score", "pathwise"])
-    return hyperparams
+    return _add_meso_params(trial, sample_sac_params(trial, n_actions, n_envs, additional_args))
+
+
+def sample_meso_tqc_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """
+    Sampler for MeSOTQC hyperparameters: the zoo's TQC sampler, plus MeSO's own parameters (the zoo has no
+    CrossQ sampler, so ``meso_crossq`` has none either).
+
+    :param trial: the Optuna trial
+    :param n_actions: dimension of the action space
+    :param n_envs: number of parallel environments
+    :param additional_args: extra information passed by the zoo (HER replay buffer, ...)
+    :return: keyword arguments for ``MeSOTQC``
+    """
+    from rl_zoo3.hyperparams_opt import sample_tqc_params
+
+    return _add_meso_params(trial, sample_tqc_params(trial, n_actions, n_envs, additional_args))
 
 
 def _missing_pybullet(**kwargs: Any) -> gym.Env:
@@ -105,7 +133,8 @@ def register_pybullet_envs() -> bool:
 
 def register_meso_in_zoo() -> None:
     """
-    Register MeSO as ``meso`` in rl_zoo3 (algorithm table, hyperparameter sampler and converter), and the PyBullet envs.
+    Register MeSO's algorithms (``meso``, ``meso_tqc``, ``meso_crossq``) in rl_zoo3 (algorithm table, hyperparameter
+    samplers and converters), and the PyBullet envs.
 
     Idempotent: calling it again changes nothing.
     """
@@ -119,9 +148,11 @@ def register_meso_in_zoo() -> None:
         if module_name == "rl_zoo3" or module_name.startswith("rl_zoo3."):
             algos = getattr(module, "ALGOS", None)
             if isinstance(algos, dict):
-                algos[ALGO_NAME] = MeSO
+                algos.update(MESO_ALGOS)
     hyperparams_opt.HYPERPARAMS_SAMPLER[ALGO_NAME] = sample_meso_params
-    hyperparams_opt.HYPERPARAMS_CONVERTER[ALGO_NAME] = hyperparams_opt.convert_offpolicy_params
+    hyperparams_opt.HYPERPARAMS_SAMPLER["meso_tqc"] = sample_meso_tqc_params
+    for algo in MESO_ALGOS:
+        hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = hyperparams_opt.convert_offpolicy_params
     register_pybullet_envs()
 
 

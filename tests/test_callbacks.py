@@ -11,7 +11,7 @@ from gymnasium import spaces
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.logger import configure
 
-from sb3_meso import MeSO
+from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
 from sb3_meso.callbacks import (
     ACTION_DIFFS_FILE,
     EVALUATION_FIELDS,
@@ -162,7 +162,14 @@ def test_callback_does_not_change_training():
 
 @pytest.mark.parametrize(
     ("algo", "has_std", "has_q"),
-    [(MeSO, True, True), (SAC, True, True), (TD3, False, True), (PPO, True, False)],
+    [
+        (MeSO, True, True),
+        (SAC, True, True),
+        (TD3, False, True),
+        (PPO, True, False),
+        (MeSOTQC, True, True),
+        (MeSOCrossQ, True, True),
+    ],
 )
 def test_metrics_per_algorithm(algo, has_std, has_q, tmp_path):
     kwargs = {"n_steps": 32, "batch_size": 16} if algo is PPO else {"learning_starts": 10, "batch_size": 16}
@@ -175,3 +182,27 @@ def test_metrics_per_algorithm(algo, has_std, has_q, tmp_path):
     assert math.isnan(last["q_min_mean"]) != has_q
     assert last["mean_ep_length"] == 50
     assert 0.0 <= last["action_smoothness"] <= 4.0  # Pendulum actions lie in [-2, 2]
+
+
+def test_quantile_critic_q_is_the_min_over_critics_of_their_quantile_means():
+    model = MeSOTQC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", policy_kwargs=dict(n_quantiles=5, n_critics=3))
+    gen = th.Generator().manual_seed(0)
+    observations, actions = th.randn(8, 3, generator=gen), th.rand(8, 1, generator=gen) * 2 - 1
+    with th.no_grad():
+        quantiles = model.critic(observations, actions)  # (8, 3, 5)
+    per_state = [min(quantiles[i, j].sum().item() / 5 for j in range(3)) for i in range(8)]
+    by_hand = sum(per_state) / 8
+    assert mean_q_min(model, observations, actions) == pytest.approx(by_hand, rel=1e-6)
+
+
+def test_measures_leave_batch_norm_statistics_alone(tmp_path):
+    """CrossQ's batch renormalisation: the callback's replay batch neither updates the running statistics nor the mode."""
+    model = MeSOCrossQ("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", learning_starts=10, batch_size=16)
+    model.learn(40)
+    model.policy.set_training_mode(True)
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    callback = PaperMetricsCallback(gym.make("Pendulum-v1", max_episode_steps=5), n_eval_episodes=1, results_dir=tmp_path)
+    callback.init_callback(model)
+    callback._batch_measures([])
+    assert all(th.equal(before[k], v) for k, v in model.policy.state_dict().items())
+    assert model.policy.training and model.critic.training

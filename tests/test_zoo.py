@@ -13,7 +13,7 @@ import pytest
 import rl_zoo3
 import yaml
 
-from sb3_meso import MeSO
+from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
 from sb3_meso.zoo import (
     PYBULLET_ENV_IDS,
     PYBULLET_EXTRA,
@@ -21,6 +21,7 @@ from sb3_meso.zoo import (
     meso_hyperparams_path,
     register_meso_in_zoo,
     sample_meso_params,
+    sample_meso_tqc_params,
 )
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -59,30 +60,37 @@ def load_meso_yml() -> dict:
         return yaml.safe_load(file)
 
 
-def train_and_enjoy(tmp_path: Path, env_id: str, n_timesteps: int, *extra: str) -> Path:
-    """Train ``meso`` on ``env_id`` with the zoo, check its log folder, load the model, run ``enjoy``; return the run dir."""
+CLASSES = {"meso": MeSO, "meso_tqc": MeSOTQC, "meso_crossq": MeSOCrossQ}
+
+
+def train_and_enjoy(tmp_path: Path, env_id: str, n_timesteps: int, *extra: str, algo: str = "meso") -> Path:
+    """Train ``algo`` on ``env_id`` with the zoo, check its log folder, load the model, run ``enjoy``; return the run dir."""
     log_folder = tmp_path / "logs"
     run_module(
-        "sb3_meso.train", f"--algo meso --env {env_id} -n {n_timesteps} {FAST}", "-f", str(log_folder), *extra, cwd=tmp_path
+        "sb3_meso.train", f"--algo {algo} --env {env_id} -n {n_timesteps} {FAST}", "-f", str(log_folder), *extra, cwd=tmp_path
     )
-    run_dir = log_folder / "meso" / f"{env_id}_1"
+    run_dir = log_folder / algo / f"{env_id}_1"
     model_path = run_dir / f"{env_id}.zip"
     assert model_path.is_file()
     config = load_zoo_yaml(run_dir / env_id / "config.yml")
     args = load_zoo_yaml(run_dir / env_id / "args.yml")
-    assert args["algo"] == "meso"
-    assert Path(args["conf_file"]) == meso_hyperparams_path()
+    assert args["algo"] == algo
+    assert Path(args["conf_file"]) == meso_hyperparams_path(algo)
     assert config["beta"] == 0.7
 
-    model = MeSO.load(model_path, device="cpu")
-    assert isinstance(model, MeSO)
+    model = CLASSES[algo].load(model_path, device="cpu")
+    assert type(model) is CLASSES[algo]
     assert model.beta == config["beta"]
     assert model.alpha_prime_weight == config["alpha_prime_weight"]
     # It trained: the learner took gradient steps
     assert model._n_updates > 0
 
     result = run_module(
-        "sb3_meso.enjoy", f"--algo meso --env {env_id} -n 20 --no-render --num-threads 1", "-f", str(log_folder), cwd=tmp_path
+        "sb3_meso.enjoy",
+        f"--algo {algo} --env {env_id} -n 20 --no-render --num-threads 1",
+        "-f",
+        str(log_folder),
+        cwd=tmp_path,
     )
     assert f"Loading {model_path}" in result.stdout
     return run_dir
@@ -94,10 +102,13 @@ def test_register_meso_in_zoo_covers_every_lookup():
     from rl_zoo3 import exp_manager, hyperparams_opt, train, utils
 
     for module in (rl_zoo3, utils, train, exp_manager):
-        assert module.ALGOS["meso"] is MeSO
+        for name, cls in CLASSES.items():
+            assert module.ALGOS[name] is cls
     assert hyperparams_opt.HYPERPARAMS_SAMPLER["meso"] is sample_meso_params
     assert exp_manager.HYPERPARAMS_SAMPLER["meso"] is sample_meso_params
-    assert exp_manager.HYPERPARAMS_CONVERTER["meso"] is hyperparams_opt.convert_offpolicy_params
+    assert exp_manager.HYPERPARAMS_SAMPLER["meso_tqc"] is sample_meso_tqc_params
+    for name in CLASSES:
+        assert exp_manager.HYPERPARAMS_CONVERTER[name] is hyperparams_opt.convert_offpolicy_params
     # The zoo's own algorithms are untouched
     assert utils.ALGOS["sac"].__name__ == "SAC"
     assert hyperparams_opt.HYPERPARAMS_SAMPLER["sac"] is hyperparams_opt.sample_sac_params
@@ -119,11 +130,45 @@ def test_sampler_is_sac_sampler_plus_meso_params():
     MeSO("MlpPolicy", "Pendulum-v1", **params, learning_starts=10**6, device="cpu")
 
 
+def test_tqc_sampler_is_tqc_sampler_plus_meso_params():
+    from rl_zoo3.hyperparams_opt import sample_tqc_params
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1))
+    trial = study.ask()
+    params = sample_meso_tqc_params(trial, n_actions=1, n_envs=1, additional_args={"using_her_replay_buffer": False})
+    meso_keys = ("beta", "alpha_prime_weight", "n_ratio_samples", "forward_kl_gradient")
+    tqc_params = sample_tqc_params(optuna.trial.FixedTrial(dict(trial.params)), 1, 1, {"using_her_replay_buffer": False})
+    assert {k: v for k, v in params.items() if k not in meso_keys} == tqc_params
+    assert set(meso_keys) <= set(params)
+
+
 def test_default_conf_file():
     assert default_conf_file("meso") == str(meso_hyperparams_path())
-    assert meso_hyperparams_path().is_file()
+    for algo in CLASSES:
+        assert default_conf_file(algo) == str(meso_hyperparams_path(algo)) and meso_hyperparams_path(algo).is_file()
+        assert meso_hyperparams_path(algo).name == f"{algo}.yml"
     for algo in ("sac", "td3", "ppo", "tqc", "crossq"):
         assert default_conf_file(algo) is None
+    with pytest.raises(ValueError, match="not one of MeSO's algorithms"):
+        meso_hyperparams_path("tqc")
+
+
+@pytest.mark.parametrize("algo", ["meso_tqc", "meso_crossq"])
+def test_family_yml_is_the_parents_zoo_file_plus_meso(algo: str):
+    """Every entry is the zoo's entry for the parent (v5 ids: its v4 entry), plus MeSO's parameters and Table IV's w."""
+    parent = algo.removeprefix("meso_")
+    with open(Path(rl_zoo3.__file__).parent / "hyperparams" / f"{parent}.yml") as file:
+        zoo = yaml.safe_load(file)
+    with open(meso_hyperparams_path(algo)) as file:
+        ours = yaml.safe_load(file)
+    meso_keys = {"beta", "alpha_prime_weight", "alpha_prime_schedule", "n_ratio_samples"}
+    for env_id, entry in ours.items():
+        assert entry["beta"] == 0.7, env_id
+        zoo_id = env_id.replace("-v5", "-v4")
+        assert {k: v for k, v in entry.items() if k not in meso_keys} == zoo[zoo_id], env_id
+        if env_id in TABLE_IV:
+            assert entry["alpha_prime_weight"] == TABLE_IV[env_id], env_id
+    assert {"Pendulum-v1", "Hopper-v5", "HalfCheetah-v5", "Humanoid-v5"} <= set(ours)
 
 
 def test_meso_yml_entries():
@@ -212,6 +257,11 @@ def test_train_enjoy_pendulum(tmp_path: Path):
     run_dir = train_and_enjoy(tmp_path, "Pendulum-v1", 600)
     assert (run_dir / "Pendulum-v1" / "config.yml").is_file()
     assert (run_dir / "Pendulum-v1" / "args.yml").is_file()
+
+
+@pytest.mark.parametrize("algo", ["meso_tqc", "meso_crossq"])
+def test_train_enjoy_family(algo: str, tmp_path: Path):
+    train_and_enjoy(tmp_path, "Pendulum-v1", 400, "--hyperparams", "learning_starts:200", algo=algo)
 
 
 def test_train_enjoy_mujoco_from_file(tmp_path: Path):
@@ -314,6 +364,8 @@ def test_wheel_ships_meso_yml(tmp_path: Path):
         "print(path)\n"
         "assert path.is_file(), path\n"
         "assert yaml.safe_load(path.read_text())['Humanoid-v5']['alpha_prime_weight'] == 7.0\n"
+        "for algo in ('meso_tqc', 'meso_crossq'):\n"
+        "    assert yaml.safe_load(meso_hyperparams_path(algo).read_text())['Hopper-v5']['beta'] == 0.7\n"
     )
     env = {**os.environ, "PYTHONPATH": str(target)}
     result = subprocess.run([sys.executable, "-c", code], cwd=outside, env=env, capture_output=True, text=True, timeout=120)

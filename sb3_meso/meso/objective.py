@@ -8,6 +8,7 @@ gradient step and the compiled one (``torch.compile`` traces them as they are).
 """
 
 import math
+from collections.abc import Iterable
 
 import torch as th
 from torch.nn import functional as F
@@ -70,7 +71,37 @@ def critic_target(
     return rewards + (1 - dones) * discounts * next_q_values
 
 
-def critic_loss(current_q_values: tuple[th.Tensor, ...], target_q_values: th.Tensor) -> th.Tensor:
+def truncated_quantile_target(
+    rewards: th.Tensor,
+    dones: th.Tensor,
+    discounts: th.Tensor | float,
+    next_quantiles: th.Tensor,
+    n_target_quantiles: int,
+    next_log_prob: th.Tensor,
+    alpha_prime: th.Tensor,
+) -> th.Tensor:
+    """
+    Eq. (17) on TQC's distributional critic: the target atoms
+    ``y_i = r + gamma (1 - done) (z_(i)(s', a') - alpha' log pi(a'|s'))`` for the ``n_target_quantiles`` smallest
+    atoms ``z_(i)`` of the pooled target quantiles (TQC's truncation), with ``a' ~ pi(.|s')``. With
+    ``alpha' = alpha`` this is TQC's target, operation for operation.
+
+    :param rewards: ``(batch, 1)``
+    :param dones: ``(batch, 1)``
+    :param discounts: ``gamma``, or ``gamma ** n`` per sample for n-step replay (``(batch, 1)``)
+    :param next_quantiles: the target critics' quantiles at ``(s', a')``, ``(batch, n_critics, n_quantiles)``
+    :param n_target_quantiles: how many of the smallest pooled atoms are kept
+    :param next_log_prob: ``log pi(a'|s')``, ``(batch, 1)``
+    :param alpha_prime: the critic target's entropy coefficient ``alpha'``
+    :return: the target atoms, ``(batch, 1, n_target_quantiles)`` (broadcastable against each critic's quantiles)
+    """
+    sorted_quantiles, _ = th.sort(next_quantiles.reshape(next_quantiles.shape[0], -1))
+    target_quantiles = sorted_quantiles[:, :n_target_quantiles] - alpha_prime * next_log_prob
+    target_quantiles = rewards + (1 - dones) * discounts * target_quantiles
+    return target_quantiles.unsqueeze(dim=1)
+
+
+def critic_loss(current_q_values: Iterable[th.Tensor], target_q_values: th.Tensor) -> th.Tensor:
     """Eq. (18), summed over the critics: ``sum_j 0.5 * mean((Q_j(s, a) - y)^2)`` (SAC's critic loss)."""
     loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
     assert isinstance(loss, th.Tensor)

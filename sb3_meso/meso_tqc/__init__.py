@@ -1,0 +1,3 @@
+from sb3_meso.meso_tqc.meso_tqc import MeSOTQC
+
+__all__ = ["MeSOTQC"]
