@@ -3,6 +3,7 @@ Time one gradient step (``train(gradient_steps=1)``, as ``learn`` calls it) of S
 
     python benchmarks/step_time.py                       # HalfCheetah-v5 sizes, batch 256, 1 thread
     python benchmarks/step_time.py --batch-sizes 256 1024 --envs HalfCheetah-v5 Humanoid-v5
+    python benchmarks/step_time.py --variants "sb3-contrib TQC" "MeSOTQC (eager)" "MeSOTQC (compiled)"
 
 The variants are timed in interleaved rounds (SAC, MeSO, ..., SAC, MeSO, ...) after a warm-up, so that a change
 in machine load hits all of them alike; the figure is the median over rounds of the mean ms per step in a round.
@@ -21,12 +22,13 @@ import gymnasium as gym
 import numpy as np
 import stable_baselines3
 import torch as th
+from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 import sb3_meso
-from sb3_meso import MeSO
+from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
 
 # Each variant: its algorithm class and the keyword arguments that set it apart.
 VARIANTS: dict[str, tuple[type[OffPolicyAlgorithm], dict[str, Any]]] = {
@@ -37,7 +39,15 @@ VARIANTS: dict[str, tuple[type[OffPolicyAlgorithm], dict[str, Any]]] = {
     "MeSO (ensemble, compiled)": (MeSO, {"compile_update": True}),
     # Opt-in: the same, with the matrix products in bf16 (AMX)
     "MeSO (compiled, bf16)": (MeSO, {"compile_update": True, "bf16_matmul": True}),
+    # MeSO on sb3-contrib's critics, against their parents (pass the parent first in --variants)
+    "sb3-contrib TQC": (TQC, {}),
+    "MeSOTQC (eager)": (MeSOTQC, {"compile_update": False}),
+    "MeSOTQC (compiled)": (MeSOTQC, {"compile_update": True}),
+    "sb3-contrib CrossQ": (CrossQ, {}),
+    "MeSOCrossQ (eager)": (MeSOCrossQ, {}),
 }
+# What runs without --variants: SAC and MeSO's step
+DEFAULT_VARIANTS = [name for name, (algo_class, _) in VARIANTS.items() if algo_class in (SAC, MeSO)]
 
 
 def cpu_name() -> str:
@@ -159,8 +169,9 @@ def main(argv: list[str] | None = None) -> None:
         "--variants",
         nargs="+",
         choices=list(VARIANTS),
-        default=list(VARIANTS),
-        help="what to time; the first is the baseline of the ratio column (default: all, SB3 SAC first)",
+        default=DEFAULT_VARIANTS,
+        help="what to time; the first is the baseline of the ratio column (default: SB3 SAC and MeSO's variants, "
+        "SB3 SAC first)",
     )
     parser.add_argument("--profile", action="store_true", help="also print a torch-profiler table per variant")
     parser.add_argument(

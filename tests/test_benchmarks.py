@@ -29,14 +29,22 @@ def test_step_time_smoke(monkeypatch, capsys):
     run_script("step_time.py", ["--steps", "2", "--rounds", "1", "--warmup", "1", "--batch-sizes", "32"], monkeypatch)
     out = capsys.readouterr().out
     runs = variant_lines(out)
-    variants = runpy.run_path(str(BENCHMARKS / "step_time.py"))["VARIANTS"]
-    assert list(runs) == list(variants)
+    assert list(runs) == runpy.run_path(str(BENCHMARKS / "step_time.py"))["DEFAULT_VARIANTS"]
     for name, (ms, ratio, first_step_s) in runs.items():
         assert ms > 0 and ratio > 0 and first_step_s > 0, name
     assert runs["SB3 SAC"][1] == 1.0
     # The compiled variants' first step includes the compilation
     assert runs["MeSO (ensemble, compiled)"][2] > 10 * runs["MeSO (ensemble, eager)"][2]
     assert "torch thread" in out
+
+
+def test_step_time_family_against_parents(monkeypatch, capsys):
+    family = ["sb3-contrib TQC", "MeSOTQC (eager)", "sb3-contrib CrossQ", "MeSOCrossQ (eager)"]
+    argv = ["--steps", "2", "--rounds", "1", "--warmup", "1", "--batch-sizes", "8", "--net-arch", "8", "8"]
+    run_script("step_time.py", [*argv, "--variants", *family], monkeypatch)
+    runs = variant_lines(capsys.readouterr().out)
+    assert list(runs) == family and runs["sb3-contrib TQC"][1] == 1.0
+    assert all(ms > 0 for ms, _, _ in runs.values())
 
 
 def test_step_time_net_arch(monkeypatch, capsys):
