@@ -46,6 +46,7 @@ VARIANTS: dict[str, tuple[type[OffPolicyAlgorithm], dict[str, Any]]] = {
     "sb3-contrib CrossQ": (CrossQ, {}),
     "MeSOCrossQ (eager)": (MeSOCrossQ, {}),
 }
+DEFAULT_LAYERS = "each algorithm's default (SAC, TQC: 256 256; CrossQ: actor 256 256, critics 1024 1024)"
 # What runs without --variants: SAC and MeSO's step
 DEFAULT_VARIANTS = [name for name, (algo_class, _) in VARIANTS.items() if algo_class in (SAC, MeSO)]
 
@@ -190,7 +191,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(
         f"{args.rounds} rounds x {args.steps} steps after {args.warmup} warm-up steps; "
-        f"median {args.clock}-clock ms per gradient step; hidden layers {args.net_arch or [256, 256]}"
+        f"median {args.clock}-clock ms per gradient step; hidden layers {args.net_arch or DEFAULT_LAYERS}"
     )
     print(
         f"ratio: ms/step over {args.variants[0]}'s in the same run; first step s: the first train(1) call, "
