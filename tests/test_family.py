@@ -9,7 +9,7 @@ from conftest import RecordingLogger, assert_same_parameters, make_fixed_batch
 from sb3_contrib import TQC, CrossQ
 from test_meso import SAC_EQUIVALENT, squashed_log_prob
 
-from sb3_meso import MeSOCrossQ, MeSOTQC
+from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
 from sb3_meso.experiments import compare
 
 TINY = {
@@ -198,11 +198,25 @@ def test_save_load_round_trip(family, tmp_path):
 
 
 @pytest.mark.parametrize("family", ["tqc", "crossq"])
-def test_parent_zip_is_refused(family, tmp_path):
+def test_parent_zip_is_refused_with_its_loader_named(family, tmp_path):
     parent_class, meso_class = PAIRS[family]
     parent_class("MlpPolicy", "Pendulum-v1", **TINY[family]).save(tmp_path / "parent.zip")
-    with pytest.raises(ValueError, match=f"not saved by {meso_class.__name__}"):
+    with pytest.raises(ValueError, match=f"not saved by {meso_class.__name__}.*sb3_contrib.{parent_class.__name__}.load"):
         meso_class.load(tmp_path / "parent.zip")
+
+
+def test_another_meso_class_zip_is_refused(tmp_path):
+    """A zip of MeSO on one parent does not load into MeSO on another (it would fail later, inside learn)."""
+    classes = {"MeSO": MeSO, "MeSOTQC": MeSOTQC, "MeSOCrossQ": MeSOCrossQ}
+    for name, cls in classes.items():
+        cls("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8, 8])).save(tmp_path / f"{name}.zip")
+    for saved_name in classes:
+        for loader_name, loader in classes.items():
+            if loader_name == saved_name:
+                assert type(loader.load(tmp_path / f"{saved_name}.zip")) is loader
+            else:
+                with pytest.raises(ValueError, match=f"not by {loader_name} .*load it with sb3_meso.{saved_name}.load"):
+                    loader.load(tmp_path / f"{saved_name}.zip")
 
 
 @pytest.mark.parametrize("family", ["tqc", "crossq"])

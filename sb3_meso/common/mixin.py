@@ -184,6 +184,17 @@ def _check_alpha_prime_schedule(schedule: Any) -> str | Schedule:
     )
 
 
+# Which of sb3-meso's classes adds MeSO to which parent algorithm (for load's messages)
+MESO_CLASS_NAMES = {"SAC": "sb3_meso.MeSO", "TQC": "sb3_meso.MeSOTQC", "CrossQ": "sb3_meso.MeSOCrossQ"}
+
+# The loaders of the zips a MeSO class is most likely handed by mistake, by the module of their policy
+_LOADERS_BY_POLICY_MODULE = {
+    "stable_baselines3.sac.policies": "stable_baselines3.SAC.load",
+    "stable_baselines3.td3.policies": "stable_baselines3.TD3.load",
+    "sb3_contrib.tqc.policies": "sb3_contrib.TQC.load",
+    "sb3_contrib.crossq.policies": "sb3_contrib.CrossQ.load",
+}
+
 # MeSO's own constructor arguments and their checks (all run before the parent algorithm's constructor)
 _PARAMETER_CHECKS: dict[str, Any] = {
     "beta": lambda value: _check_non_negative("beta", value),
@@ -256,7 +267,14 @@ class MeSOMixin:
         self.ratio_clip = _check_ratio_clip(ratio_clip)
         self.n_ratio_samples = _check_n_ratio_samples(n_ratio_samples, self.beta)
         self.forward_kl_gradient = _check_choice("forward_kl_gradient", forward_kl_gradient, FORWARD_KL_GRADIENTS)
+        # Saved with the model, so that ``load`` can tell MeSO on SAC from MeSO on TQC or CrossQ
+        self.meso_parent_algorithm = self._parent_algorithm().__name__
         self._compiled_losses = None
+
+    @classmethod
+    def _parent_algorithm(cls) -> type:
+        """The SB3 / sb3-contrib algorithm this class adds MeSO to (``SAC``, ``TQC``, ``CrossQ``)."""
+        return next(base for base in cls.__mro__ if base.__module__.startswith(("stable_baselines3.", "sb3_contrib.")))
 
     def _set_compile_parameters(self, compile_update: bool | None, bf16_matmul: bool) -> None:
         """Check and store ``compile_update`` and ``bf16_matmul`` (for the classes that offer them)."""
@@ -329,11 +347,20 @@ class MeSOMixin:
         that reading, and a warning says so.
         """
         saved = _saved_attributes(path)
+        parent = cls._parent_algorithm()
         if "beta" not in saved:
             policy_module = (saved.get("policy_class") or {}).get("__module__", "unknown")
+            loader = _LOADERS_BY_POLICY_MODULE.get(policy_module, "the class that saved it")
             raise ValueError(
                 f"{path} was not saved by {cls.__name__} (it has none of MeSO's parameters; its policy comes from "
-                f"{policy_module}): load it with the class that saved it, e.g. stable_baselines3.SAC.load"
+                f"{policy_module}): load it with {loader}"
+            )
+        # Zips saved before the family existed are MeSO's, on SAC
+        saved_parent = saved.get("meso_parent_algorithm", "SAC")
+        if saved_parent != parent.__name__:
+            raise ValueError(
+                f"{path} was saved by MeSO on {saved_parent}, not by {cls.__name__} (MeSO on {parent.__name__}): load it "
+                f"with {MESO_CLASS_NAMES.get(saved_parent, 'the class that saved it')}.load"
             )
         if "forward_kl_gradient" not in kwargs and "forward_kl_gradient" not in saved:
             warnings.warn(
