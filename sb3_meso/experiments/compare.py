@@ -592,7 +592,13 @@ def make_parser() -> argparse.ArgumentParser:
         prog="sb3-meso compare",
         description="Train algorithms x envs x seeds with the zoo's hyperparameters and record the paper's metrics.",
     )
-    parser.add_argument("--algos", nargs="+", default=list(DEFAULT_ALGOS), help="zoo algorithm names (default: %(default)s)")
+    parser.add_argument(
+        "--algos",
+        nargs="+",
+        default=list(DEFAULT_ALGOS),
+        help="zoo algorithm names: rl_zoo3's (sac, td3, ppo, tqc, crossq, ...) and meso, meso_tqc, meso_crossq "
+        "(default: %(default)s)",
+    )
     parser.add_argument("--envs", nargs="+", default=list(DEFAULT_ENVS), help="environment ids (default: %(default)s)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds (default: %(default)s)")
     parser.add_argument(
