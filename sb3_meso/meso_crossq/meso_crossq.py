@@ -148,8 +148,7 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
         """CrossQ has no target networks."""
 
     def _q_estimate(self, observations: PyTorchObs, actions: th.Tensor) -> th.Tensor:
-        """``Qmin(s, a) = min_j Q_j(s, a)`` with the critics' batch norm in evaluation mode, as CrossQ's actor loss."""
-        self.critic.set_bn_training_mode(False)
+        """``Qmin(s, a) = min_j Q_j(s, a)`` (read in the actor loss, with the critics' batch norm in evaluation mode)."""
         q_values, _ = th.min(th.cat(self.critic(observations, actions), dim=1), dim=1, keepdim=True)
         return q_values
 
@@ -187,7 +186,11 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
     def _actor_loss(
         self, observations: PyTorchObs, noise: th.Tensor | None, extra_noise: th.Tensor, ent_coef: th.Tensor
     ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
-        """MeSO's actor loss, with the actor's batch norm in training mode for its one forward pass, as in CrossQ."""
+        """
+        MeSO's actor loss, as CrossQ reads it: the critics' batch norm in evaluation mode, the actor's in training mode
+        for its one forward pass.
+        """
+        self.critic.set_bn_training_mode(False)
         self.actor.set_bn_training_mode(True)
         try:
             return super()._actor_loss(observations, noise, extra_noise, ent_coef)
