@@ -1,0 +1,29 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - meso
+  - - device
+    - auto
+  - - env_id
+    - HalfCheetah-v5
+  - - eval_freq
+    - 2000
+  - - hyperparams
+    - !!python/tuple
+      - !!python/tuple
+        - forward_kl_gradient
+        - pathwise
+      - !!python/tuple
+        - learning_starts
+        - 10000
+  - - n_eval_episodes
+    - 5
+  - - n_threads
+    - 1
+  - - n_timesteps
+    - 30000
+  - - save_model
+    - false
+  - - seed
+    - 2
+  - - tensorboard
+    - false
