@@ -181,7 +181,8 @@ def test_claims_table_verdicts(tmp_path):
     assert verdicts["control cost lower (Table II: `reward_ctrl` closer to 0)"] == "**holds**"
     ppo = markdown.split("### meso vs ppo")[1].split("##")[0]
     assert "too few seeds for a verdict" in ppo and "(5 vs 2 seeds)" in ppo
-    assert "### meso vs td3" not in markdown, "a pair without runs is skipped"
+    assert "### meso vs td3" not in markdown, "a pair without runs has no table"
+    assert "No claims table for `meso` vs `td3`: no finished runs of `td3`." in markdown
 
 
 def test_claim_verdict_directions():

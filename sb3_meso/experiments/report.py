@@ -387,7 +387,7 @@ def write_report(
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
     :param output_dir: where to write (default: ``results_dir``)
-    :param claims: ``(algorithm, baseline)`` pairs whose claims table to write (pairs without runs are skipped)
+    :param claims: ``(algorithm, baseline)`` pairs whose claims table to write (a pair without runs gets a line saying so)
     :return: the path of ``report.md``, and the runs left out as incomplete or damaged (folder, reasons)
     """
     results_dir = Path(results_dir)
@@ -445,7 +445,15 @@ def write_report(
         lines += [f"![{env}: consecutive action differences]({rel}/{heatmap_file(env)})", ""]
     present = {r["algo"] for r in runs}
     pairs = [(a, b) for a, b in claims if a in present and b in present]
-    if pairs:
+    # A requested pair without runs (a typo, or a grid not finished yet) is named, so its table is not silently absent
+    without_runs = [
+        f"No claims table for `{a}` vs `{b}`: no finished runs of "
+        + " or ".join(f"`{name}`" for name in (a, b) if name not in present)
+        + "."
+        for a, b in claims
+        if (a, b) not in pairs
+    ]
+    if pairs or without_runs:
         lines += [
             "## The paper's claims",
             "",
@@ -457,6 +465,8 @@ def write_report(
         ]
         for algo, baseline in pairs:
             lines += claims_table(runs, algo, baseline)
+        for line in without_runs:
+            lines += [line, ""]
     lines += [
         "## Figures",
         "",
