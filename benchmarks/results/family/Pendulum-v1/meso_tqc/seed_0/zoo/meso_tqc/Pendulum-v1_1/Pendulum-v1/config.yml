@@ -1,0 +1,15 @@
+!!python/object/apply:collections.OrderedDict
+- - - alpha_prime_schedule
+    - linear
+  - - alpha_prime_weight
+    - 1.0
+  - - beta
+    - 0.7
+  - - learning_rate
+    - 0.001
+  - - n_ratio_samples
+    - 2
+  - - n_timesteps
+    - 20000
+  - - policy
+    - MlpPolicy
