@@ -1,0 +1,17 @@
+!!python/object/apply:collections.OrderedDict
+- - - alpha_prime_schedule
+    - linear
+  - - alpha_prime_weight
+    - 1.0
+  - - beta
+    - 0.7
+  - - n_ratio_samples
+    - 2
+  - - n_timesteps
+    - 20000
+  - - policy
+    - MlpPolicy
+  - - policy_delay
+    - 2
+  - - policy_kwargs
+    - dict(net_arch=[256, 256])
