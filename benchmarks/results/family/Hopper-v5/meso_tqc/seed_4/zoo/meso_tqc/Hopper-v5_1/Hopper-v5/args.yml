@@ -1,0 +1,23 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - meso_tqc
+  - - device
+    - auto
+  - - env_id
+    - Hopper-v5
+  - - eval_freq
+    - 2000
+  - - hyperparams
+    - !!python/tuple []
+  - - n_eval_episodes
+    - 5
+  - - n_threads
+    - 1
+  - - n_timesteps
+    - 30000
+  - - save_model
+    - false
+  - - seed
+    - 4
+  - - tensorboard
+    - false

@@ -1,0 +1,17 @@
+!!python/object/apply:collections.OrderedDict
+- - - alpha_prime_schedule
+    - linear
+  - - alpha_prime_weight
+    - 1.0
+  - - beta
+    - 0.7
+  - - learning_starts
+    - 10000
+  - - n_ratio_samples
+    - 2
+  - - n_timesteps
+    - 1000000.0
+  - - policy
+    - MlpPolicy
+  - - top_quantiles_to_drop_per_net
+    - 5
