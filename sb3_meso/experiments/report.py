@@ -33,6 +33,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from matplotlib.ticker import EngFormatter
 from scipy import stats
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
@@ -336,6 +337,8 @@ def _plot_over_training(runs: Sequence[dict[str, Any]], column: str, ylabel: str
             ax.legend(fontsize="small")
         ax.set_title(env)
         ax.set_xlabel("environment steps")
+        # "20 k", not "20000": full step counts run into each other on a narrow panel
+        ax.xaxis.set_major_formatter(EngFormatter())
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     fig.suptitle(title)
