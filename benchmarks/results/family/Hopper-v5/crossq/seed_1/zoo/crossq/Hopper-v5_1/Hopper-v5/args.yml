@@ -1,0 +1,29 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - crossq
+  - - device
+    - auto
+  - - env_id
+    - Hopper-v5
+  - - eval_freq
+    - 2000
+  - - hyperparams
+    - !!python/tuple
+      - !!python/tuple
+        - learning_starts
+        - 5000
+      - !!python/tuple
+        - policy_kwargs
+        - dict(net_arch=dict(pi=[256, 256], qf=[256, 256]))
+  - - n_eval_episodes
+    - 5
+  - - n_threads
+    - 1
+  - - n_timesteps
+    - 30000
+  - - save_model
+    - false
+  - - seed
+    - 1
+  - - tensorboard
+    - false

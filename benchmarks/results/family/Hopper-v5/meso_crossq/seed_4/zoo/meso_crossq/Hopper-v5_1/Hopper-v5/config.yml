@@ -1,0 +1,23 @@
+!!python/object/apply:collections.OrderedDict
+- - - alpha_prime_schedule
+    - linear
+  - - alpha_prime_weight
+    - 1.0
+  - - beta
+    - 0.7
+  - - buffer_size
+    - 1000000
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 5000
+  - - n_ratio_samples
+    - 2
+  - - n_timesteps
+    - 5000000.0
+  - - policy
+    - MlpPolicy
+  - - policy_delay
+    - 3
+  - - policy_kwargs
+    - dict(net_arch=dict(pi=[256, 256], qf=[256, 256]))
