@@ -49,6 +49,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, sync_envs_normalization
 
+from sb3_meso.common.objective import min_over_critics
+
 EVALUATION_FIELDS = (
     "timesteps",
     "wall_time_s",
@@ -161,7 +163,7 @@ def mean_q_min(model: BaseAlgorithm, observations: Any, actions: th.Tensor) -> f
     with th.no_grad():
         output = critic(observations, actions)
         q_values = output.mean(dim=2) if isinstance(output, th.Tensor) else th.cat(output, dim=1)
-        return float(q_values.min(dim=1).values.mean().item())
+        return float(min_over_critics(q_values).mean().item())
 
 
 def _fmt(value: float) -> str:

@@ -1,4 +1,5 @@
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -20,6 +21,20 @@ th.set_num_threads(1)
 # ask for the compiled one with compile_update=True. Set before any worker process starts, so the compare and
 # zoo tests' subprocesses inherit it.
 os.environ.setdefault("SB3_MESO_COMPILE_UPDATE", "0")
+
+
+# MeSO's parameters that make its objective SAC's (and TQC's, CrossQ's): the bitwise-equivalence tests use them.
+SAC_EQUIVALENT = dict(beta=0.0, alpha_prime_weight=1.0, alpha_prime_schedule="constant")
+
+
+def gaussian_log_density(x: th.Tensor, mean: th.Tensor, std: th.Tensor) -> th.Tensor:
+    """``log N(x; mean, std)`` summed over the last dimension, written out by hand."""
+    return (-0.5 * ((x - mean) / std) ** 2 - th.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def squashed_log_prob(gaussian_actions, mean, std):
+    """``log pi(tanh(u)|s)`` of the tanh-squashed Gaussian, by hand (with SB3's 1e-6 in the Jacobian term)."""
+    return gaussian_log_density(gaussian_actions, mean, std) - th.log(1 - th.tanh(gaussian_actions) ** 2 + 1e-6).sum(-1)
 
 
 class RecordingLogger(Logger):
@@ -54,6 +69,19 @@ def make_fixed_batch(obs_dim: int, action_dim: int, batch: int) -> ReplayBufferS
         dones=(th.rand(batch, 1, generator=gen) < 0.25).float(),
         rewards=th.randn(batch, 1, generator=gen),
     )
+
+
+def recorded_replay_batches(model, monkeypatch: pytest.MonkeyPatch) -> list:
+    """Every batch that ``model``'s replay buffer hands out from now on (the buffer still samples as before)."""
+    batches = []
+    sample = model.replay_buffer.sample
+
+    def recording_sample(*args, **kwargs):
+        batches.append(sample(*args, **kwargs))
+        return batches[-1]
+
+    monkeypatch.setattr(model.replay_buffer, "sample", recording_sample)
+    return batches
 
 
 def assert_trained(model, learn_steps: int) -> None:

@@ -10,6 +10,16 @@ from conftest import ALGOS, ENV, EVAL_FREQ, FAIL_ENV_VAR, N_TIMESTEPS, RUN_DIRS,
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 from sb3_meso.experiments import compare
+from sb3_meso.experiments.backends import run_grid
+from sb3_meso.experiments.grid import (
+    GridError,
+    build_grid,
+    parse_algo_seeds,
+    parse_hyperparams,
+    parse_per_env,
+    parse_variants,
+    validate_grid,
+)
 from sb3_meso.experiments.store import RUN_FILE
 
 
@@ -65,7 +75,7 @@ def test_tiny_grid_writes_every_file(tmp_path_factory):
 def test_rerun_does_nothing_and_deleted_run_is_redone(tmp_path_factory, tmp_path):
     results = tmp_path / "results"
     shutil.copytree(tiny_grid(tmp_path_factory)["dir"], results)
-    specs = compare.build_grid(
+    specs = build_grid(
         ALGOS,
         [ENV],
         {a: list(SEEDS) for a in ALGOS},
@@ -75,7 +85,7 @@ def test_rerun_does_nothing_and_deleted_run_is_redone(tmp_path_factory, tmp_path
         hyperparams={"ppo": {"n_steps": 64}},
     )
     before = _mtimes(results)
-    summary = compare.run_grid(specs, results, n_workers=2)
+    summary = run_grid(specs, results, n_workers=2)
     assert (len(summary.skipped), summary.completed, summary.failed) == (4, [], [])
     assert _mtimes(results) == before
 
@@ -86,7 +96,7 @@ def test_rerun_does_nothing_and_deleted_run_is_redone(tmp_path_factory, tmp_path
     partial = results / redo_interrupted.with_name(redo_interrupted.name + ".partial")
     (partial / "zoo").mkdir(parents=True)
     (partial / "junk.txt").write_text("left by a killed run")
-    summary = compare.run_grid(specs, results, n_workers=2)
+    summary = run_grid(specs, results, n_workers=2)
     assert sorted(s.relative_dir() for s in summary.completed) == sorted([redo_deleted, redo_interrupted])
     assert len(summary.skipped) == 2 and summary.failed == []
     after = _mtimes(results)
@@ -112,19 +122,19 @@ def test_other_settings_are_refused(tmp_path_factory):
 
 def test_cli_parsing():
     envs = ["Pendulum-v1", "Hopper-v5"]
-    assert compare.parse_per_env(["5000", "Hopper-v5=1e4"], envs, 0, "--n-timesteps") == {
+    assert parse_per_env(["5000", "Hopper-v5=1e4"], envs, 0, "--n-timesteps") == {
         "Pendulum-v1": 5000,
         "Hopper-v5": 10000,
     }
-    assert compare.parse_algo_seeds(["td3=0,1"], ["meso", "td3"], [0, 1, 2]) == {"meso": [0, 1, 2], "td3": [0, 1]}
-    assert compare.parse_hyperparams(["td3:learning_starts=1000", "td3:policy_kwargs=dict(net_arch=[64])"], ["td3"]) == {
+    assert parse_algo_seeds(["td3=0,1"], ["meso", "td3"], [0, 1, 2]) == {"meso": [0, 1, 2], "td3": [0, 1]}
+    assert parse_hyperparams(["td3:learning_starts=1000", "td3:policy_kwargs=dict(net_arch=[64])"], ["td3"]) == {
         "td3": {"learning_starts": 1000, "policy_kwargs": "dict(net_arch=[64])"}
     }
-    with pytest.raises(SystemExit):
-        compare.parse_per_env(["Walker2d-v5=10"], envs, 0, "--n-timesteps")
-    with pytest.raises(SystemExit):
-        compare.parse_hyperparams(["learning_starts=1000"], ["td3"])
-    grid = compare.build_grid(
+    with pytest.raises(GridError, match=r"--n-timesteps: 'Walker2d-v5' is not one of --envs"):
+        parse_per_env(["Walker2d-v5=10"], envs, 0, "--n-timesteps")
+    with pytest.raises(GridError, match=r"--hyperparams: 'learning_starts=1000' is not ALGO:KEY=VALUE"):
+        parse_hyperparams(["learning_starts=1000"], ["td3"])
+    grid = build_grid(
         ["ppo", "meso"], envs, {"ppo": [0], "meso": [0, 1]}, {"Pendulum-v1": 100, "Hopper-v5": 200}, dict.fromkeys(envs, 50)
     )
     assert len(grid) == 6
@@ -158,11 +168,11 @@ def test_dask_backend_gives_the_same_files(tmp_path_factory, tmp_path):
 
 def test_variants_run_beside_their_algorithm_under_their_own_name():
     errors: list[str] = []
-    variants = compare.parse_variants(
+    variants = parse_variants(
         ["meso-pathwise=meso:forward_kl_gradient=pathwise", "meso-pathwise=meso:beta=0.5"], ["meso", "sac"], errors
     )
     assert errors == [] and variants == {"meso-pathwise": ("meso", {"forward_kl_gradient": "pathwise", "beta": 0.5})}
-    grid = compare.build_grid(
+    grid = build_grid(
         ["meso", "sac"],
         [ENV],
         {"meso": [0, 1], "sac": [0, 1], "meso-pathwise": [0]},
@@ -181,9 +191,9 @@ def test_variants_run_beside_their_algorithm_under_their_own_name():
 
 def test_bad_variants_are_listed():
     errors: list[str] = []
-    compare.parse_variants(["meso=meso:beta=0.5", "nokey", "x=meso:beta=["], ["meso"], errors)
+    parse_variants(["meso=meso:beta=0.5", "nokey", "x=meso:beta=["], ["meso"], errors)
     assert len(errors) == 3
-    variants = compare.parse_variants(["bad=meso:forward_kl_gradient=bogus", "other=nosuch:x=1"], ["meso"])
-    errors = compare.validate_grid(["meso"], [ENV], {"meso": {}}, variants)
+    variants = parse_variants(["bad=meso:forward_kl_gradient=bogus", "other=nosuch:x=1"], ["meso"])
+    errors = validate_grid(["meso"], [ENV], {"meso": {}}, variants)
     assert any("bad: `forward_kl_gradient` must be one of" in e for e in errors)
     assert any("--variant: unknown algorithm 'nosuch'" in e for e in errors)

@@ -8,7 +8,7 @@ import torch as th
 import torch._dynamo
 from conftest import RecordingLogger, make_fixed_batch
 
-import sb3_meso.common.mixin as mixin_module
+import sb3_meso.common.compilation as compilation_module
 from sb3_meso import MeSO
 
 # Small networks: compilation takes a few seconds per model on 2 cores, the comparison does not need 256 units.
@@ -99,7 +99,7 @@ def failing_compile(loss, device):
 
 
 def test_compilation_failure_falls_back_to_eager_with_one_warning(monkeypatch):
-    monkeypatch.setattr(mixin_module, "compile_loss", failing_compile)
+    monkeypatch.setattr(compilation_module, "compile_loss", failing_compile)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         fallen_back, eager = train_pair(monkeypatch)
@@ -120,7 +120,7 @@ def test_an_error_of_the_loss_itself_is_raised(monkeypatch):
         raise ValueError("Expected parameter loc to satisfy the constraint Real()")
 
     monkeypatch.setattr(model, "_actor_loss", nan_check_loss)
-    monkeypatch.setattr(model, "_compiled_losses", {**model._compiled_losses, "actor": nan_check_loss})
+    monkeypatch.setattr(model, "_compiled_actor_loss", nan_check_loss)
     with pytest.warns(UserWarning, match="compiled update failed"), pytest.raises(ValueError, match="loc"):
         model.train(gradient_steps=1, batch_size=16)
 

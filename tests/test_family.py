@@ -5,12 +5,11 @@ import copy
 import gymnasium as gym
 import pytest
 import torch as th
-from conftest import RecordingLogger, assert_same_parameters, make_fixed_batch
+from conftest import SAC_EQUIVALENT, RecordingLogger, assert_same_parameters, make_fixed_batch, squashed_log_prob
 from sb3_contrib import TQC, CrossQ
-from test_meso import SAC_EQUIVALENT, squashed_log_prob
 
 from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
-from sb3_meso.experiments import compare
+from sb3_meso.experiments.grid import validate_grid
 
 TINY = {
     "tqc": dict(policy_kwargs=dict(net_arch=[32, 32], n_quantiles=5, n_critics=2)),
@@ -232,7 +231,7 @@ def test_bad_input_raises_before_env_is_built(family, kwargs, message):
 
 def test_compare_accepts_the_family():
     hyperparams = {"meso_tqc": {"top_quantiles_to_drop_per_net": 3, "beta": 0.5}, "meso_crossq": {"policy_delay": 2}}
-    assert compare.validate_grid(["meso_tqc", "tqc", "meso_crossq", "crossq"], ["Pendulum-v1"], hyperparams) == []
-    errors = compare.validate_grid(["meso_crossq"], ["Pendulum-v1"], {"meso_crossq": {"compile_update": True, "beta": -1}})
+    assert validate_grid(["meso_tqc", "tqc", "meso_crossq", "crossq"], ["Pendulum-v1"], hyperparams) == []
+    errors = validate_grid(["meso_crossq"], ["Pendulum-v1"], {"meso_crossq": {"compile_update": True, "beta": -1}})
     assert any("does not take 'compile_update'" in error for error in errors)
     assert any("`beta` must be a finite float >= 0" in error for error in errors)

@@ -17,6 +17,8 @@ from conftest import RUN_DIRS, tiny_grid
 
 from sb3_meso.callbacks import EVALUATIONS_FILE
 from sb3_meso.experiments import compare, report
+from sb3_meso.experiments.backends import run_grid
+from sb3_meso.experiments.grid import build_grid, eval_freq_per_env
 from sb3_meso.experiments.store import RUN_FILE, ResultsStore
 
 ENV = "Pendulum-v1"
@@ -206,10 +208,10 @@ def test_truncated_csv_is_left_out_named_and_redone(grid_copy, tmp_path, capsys)
 
     # compare does not count it as finished: it redoes it, and only it
     untouched = {d: (grid_copy / d / RUN_FILE).stat().st_mtime_ns for d in RUN_DIRS[1:]}
-    specs = compare.build_grid(
+    specs = build_grid(
         ("meso", "ppo"), [ENV], {"meso": [0, 1], "ppo": [0, 1]}, {ENV: 300}, {ENV: 150}, 1, hyperparams=TINY_OVERRIDES
     )
-    summary = compare.run_grid(specs, grid_copy, n_workers=1)
+    summary = run_grid(specs, grid_copy, n_workers=1)
     assert [spec.relative_dir() for spec in summary.completed] == [RUN_DIRS[0]]
     assert {d: (grid_copy / d / RUN_FILE).stat().st_mtime_ns for d in RUN_DIRS[1:]} == untouched
     assert all(run.ok for run in ResultsStore(grid_copy).runs())
@@ -292,7 +294,7 @@ def test_default_eval_freq_adapts_to_a_short_budget(capsys):
     from rich.console import Console
 
     console = Console(file=sys.stdout)
-    assert compare.eval_freq_per_env(None, ["A", "B"], {"A": 800, "B": 50_000}, console) == {"A": 40, "B": 10_000}
+    assert eval_freq_per_env(None, ["A", "B"], {"A": 800, "B": 50_000}, console) == {"A": 40, "B": 10_000}
     assert "evaluating every 40 steps instead" in capsys.readouterr().out
-    assert compare.eval_freq_per_env(["5000"], ["A"], {"A": 800}, console) == {"A": 5000}
+    assert eval_freq_per_env(["5000"], ["A"], {"A": 800}, console) == {"A": 5000}
     assert "only the final evaluation" in capsys.readouterr().out

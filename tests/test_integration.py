@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch as th
-from conftest import assert_trained
+from conftest import RecordingLogger, assert_trained, recorded_replay_batches
 from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -67,13 +67,18 @@ def test_cnn_policy():
     assert_trained(MeSO("CnnPolicy", env, buffer_size=200, **{**SMALL, "policy_kwargs": dict(net_arch=[16])}), 80)
 
 
-def test_vec_env_two_envs():
+def test_vec_env_two_envs_fill_the_buffer_side_by_side():
     model = MeSO("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), **SMALL)
     model.learn(200)
-    assert model.num_timesteps == 200
+    buffer = model.replay_buffer
+    # 100 vector steps of 2 transitions each, stored side by side, from two differently seeded envs
+    assert buffer.pos == 100 and buffer.observations.shape[1] == 2
+    assert not np.array_equal(buffer.observations[:100, 0], buffer.observations[:100, 1])
+    # One gradient step per vector step once past learning_starts: steps 52, 54, ..., 200
+    assert model._n_updates == (200 - SMALL["learning_starts"]) // 2
 
 
-def test_her_replay_buffer():
+def test_her_replay_buffer_trains_on_relabelled_goals(monkeypatch):
     env = BitFlippingEnv(n_bits=4, continuous=True, max_steps=8)
     model = MeSO(
         "MultiInputPolicy",
@@ -82,35 +87,69 @@ def test_her_replay_buffer():
         replay_buffer_kwargs=dict(n_sampled_goal=2, goal_selection_strategy="future"),
         **SMALL,
     )
-    model.learn(150)
-    assert model._n_updates > 0
+    batches = recorded_replay_batches(model, monkeypatch)
+    assert_trained(model, 150)
+    sampled_rewards = th.cat([batch.rewards for batch in batches])
+    stored_rewards = model.replay_buffer.rewards[: model.replay_buffer.pos]
+    # "future" relabelling (2 of 3 samples): the batches train() read hold far more reached goals (reward 0)
+    # than the stored episodes do (measured: 27-31% against 3-7%, seeds 0-2)
+    assert (sampled_rewards == 0).float().mean().item() > (stored_rewards == 0).mean() + 0.1
 
 
 def test_n_step_replay_feeds_per_sample_discounts(monkeypatch):
     model = MeSO("MlpPolicy", "Pendulum-v1", n_steps=3, **SMALL)
-    seen = []
-    sample = model.replay_buffer.sample
-
-    def recording_sample(*args, **kwargs):
-        batch = sample(*args, **kwargs)
-        seen.append(batch.discounts)
-        return batch
-
-    monkeypatch.setattr(model.replay_buffer, "sample", recording_sample)
+    batches = recorded_replay_batches(model, monkeypatch)
     assert_trained(model, 150)
+    seen = [batch.discounts for batch in batches]
     # The buffer hands MeSO gamma ** n per sample (the hand computation checks how the target uses it)
     assert seen and all(d is not None and d.shape == (SMALL["batch_size"], 1) for d in seen)
     assert all(th.all(d <= model.gamma + 1e-6) and th.all(d >= model.gamma**3 - 1e-6) for d in seen)
 
 
-@pytest.mark.parametrize(
-    "kwargs",
-    [dict(gradient_steps=-1, train_freq=4), dict(train_freq=(1, "episode")), dict(ent_coef=0.1), dict(ent_coef="auto_0.1")],
-)
-def test_training_schedules(kwargs):
-    model = MeSO("MlpPolicy", "Pendulum-v1", **{**SMALL, **kwargs})
-    model.learn(450)
-    assert model._n_updates > 0
+def recorded_train_calls(model, monkeypatch) -> list[tuple[int, int]]:
+    """``(num_timesteps, gradient_steps)`` of each ``train`` call that ``learn`` makes."""
+    calls = []
+    train = model.train
+
+    def recording_train(gradient_steps, batch_size=64):
+        calls.append((model.num_timesteps, gradient_steps))
+        train(gradient_steps, batch_size)
+
+    monkeypatch.setattr(model, "train", recording_train)
+    return calls
+
+
+def test_gradient_steps_minus_one_trains_as_many_steps_as_collected(monkeypatch):
+    model = MeSO("MlpPolicy", "Pendulum-v1", gradient_steps=-1, train_freq=4, **SMALL)
+    calls = recorded_train_calls(model, monkeypatch)
+    model.learn(448)
+    # A rollout of 4 steps, then 4 gradient steps, from the first rollout that ends past learning_starts (52)
+    assert calls == [(step, 4) for step in range(52, 449, 4)]
+    assert model._n_updates == 4 * len(calls)
+
+
+def test_train_freq_in_episodes_trains_at_episode_ends(monkeypatch):
+    model = MeSO("MlpPolicy", "Pendulum-v1", train_freq=(1, "episode"), **SMALL)
+    calls = recorded_train_calls(model, monkeypatch)
+    model.learn(400)
+    # Pendulum-v1's episodes end at 200 steps; one gradient step after each
+    assert calls == [(200, 1), (400, 1)]
+
+
+@pytest.mark.parametrize("ent_coef", [0.1, "auto_0.1"])
+def test_fixed_and_learned_temperature(ent_coef):
+    model = MeSO("MlpPolicy", "Pendulum-v1", ent_coef=ent_coef, **SMALL)
+    model.set_logger(RecordingLogger())
+    model.learn(150)
+    logged = model.logger.history
+    if ent_coef == 0.1:
+        assert logged["ent_coef"] == pytest.approx([0.1] * len(logged["ent_coef"]))
+        assert "ent_coef_loss" not in logged
+    else:
+        # Learned from 0.1: the first step uses the initial value, later ones have moved
+        assert logged["ent_coef"][0] == pytest.approx(0.1)
+        assert logged["ent_coef"][-1] != pytest.approx(0.1)
+        assert len(logged["ent_coef_loss"]) == len(logged["ent_coef"])
 
 
 def test_callbacks_progress_bar_and_loggers(tmp_path):

@@ -10,14 +10,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import RecordingLogger, assert_same_parameters, make_fixed_batch
+from conftest import SAC_EQUIVALENT, RecordingLogger, assert_same_parameters, make_fixed_batch, squashed_log_prob
 from stable_baselines3 import SAC
 
 from sb3_meso import MeSO
-from sb3_meso.meso.objective import forward_kl_log_prob, importance_ratio
+from sb3_meso.common.objective import forward_kl_log_prob, importance_ratio
 
 # The SB3-layout critic: MeSO reproduces SAC bit for bit on it.
-SAC_EQUIVALENT = dict(beta=0.0, alpha_prime_weight=1.0, alpha_prime_schedule="constant")
 SB3_LAYOUT = dict(ensemble_critic=False)
 
 
@@ -62,14 +61,6 @@ def critic_layers(state_dict: dict[str, th.Tensor], critic: int) -> list[tuple[t
         return linear_layers(state_dict, f"qf{critic}.")
     names = sorted({k.split(".")[1] for k in state_dict if k.startswith("q_networks.")}, key=int)
     return [(state_dict[f"q_networks.{n}.weight"][critic].T, state_dict[f"q_networks.{n}.bias"][critic, 0]) for n in names]
-
-
-def gaussian_log_density(x: th.Tensor, mean: th.Tensor, std: th.Tensor) -> th.Tensor:
-    return (-0.5 * ((x - mean) / std) ** 2 - th.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-
-def squashed_log_prob(gaussian_actions, mean, std):
-    return gaussian_log_density(gaussian_actions, mean, std) - th.log(1 - th.tanh(gaussian_actions) ** 2 + 1e-6).sum(-1)
 
 
 def replay_draws(seed: int, batch: int, action_dim: int, n_ratio_samples: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:

@@ -1,7 +1,7 @@
 """
 One run of a ``sb3-meso compare`` grid: the zoo's ``ExperimentManager`` plus :class:`~sb3_meso.callbacks.PaperMetricsCallback`.
 
-The worker side of :mod:`sb3_meso.experiments.compare`: a local worker is one process per run
+The worker side of :mod:`sb3_meso.experiments.backends`: a local worker is one process per run
 (:func:`run_in_process`), a dask worker runs :func:`run_remote`. Everything here is importable and picklable. Where a
 run's files go is :mod:`sb3_meso.experiments.store`'s business.
 """

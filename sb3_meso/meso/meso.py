@@ -5,10 +5,10 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, ReplayBufferSamples, Schedule
 
 from sb3_meso.common.mixin import MeSOMixin
-from sb3_meso.meso.objective import critic_loss, critic_target
+from sb3_meso.common.objective import critic_loss, critic_target, min_over_critics
 from sb3_meso.meso.policies import CnnPolicy, EnsembleContinuousCritic, MlpPolicy, MultiInputPolicy, SACPolicy
 
 SelfMeSO = TypeVar("SelfMeSO", bound="MeSO")
@@ -158,10 +158,7 @@ class MeSO(MeSOMixin, SAC):
         _init_setup_model: bool = True,
     ):
         # Validated before SAC's constructor so that a bad value fails before any environment is built.
-        self._set_meso_parameters(
-            beta, alpha_prime_weight, alpha_prime_schedule, ratio_clip, n_ratio_samples, forward_kl_gradient
-        )
-        self._set_compile_parameters(compile_update, bf16_matmul)
+        self._set_meso_parameters(locals())
         super().__init__(
             policy,
             env,
@@ -195,26 +192,24 @@ class MeSO(MeSOMixin, SAC):
 
     def _q_estimate(self, observations: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """``Qmin(s, a) = min_j Q_j(s, a)`` over the twin critics, as SAC's actor loss reads it."""
-        q_values, _ = th.min(_q_values(self.critic, observations, actions), dim=1, keepdim=True)
-        return q_values
+        return min_over_critics(_q_values(self.critic, observations, actions))
 
     def _critic_loss(
-        self,
-        observations: PyTorchObs,
-        actions: th.Tensor,
-        next_observations: PyTorchObs,
-        rewards: th.Tensor,
-        dones: th.Tensor,
-        discounts: th.Tensor | float,
-        next_noise: th.Tensor | None,
-        alpha_prime: th.Tensor,
+        self, replay_data: ReplayBufferSamples, next_noise: th.Tensor | None, alpha_prime: th.Tensor
     ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """The critic loss, Eq. (17)-(18), and nothing to log besides it."""
         with th.no_grad():
-            next_sample = self._sample_policy(next_observations, next_noise)
-            next_q_values = _q_values(self.critic_target, next_observations, next_sample.actions)
-            target_q_values = critic_target(rewards, dones, discounts, next_q_values, next_sample.log_prob, alpha_prime)
-        current_q_values = self.critic(observations, actions)
+            next_sample = self._sample_policy(replay_data.next_observations, next_noise)
+            next_q_values = _q_values(self.critic_target, replay_data.next_observations, next_sample.actions)
+            target_q_values = critic_target(
+                replay_data.rewards,
+                replay_data.dones,
+                self._discounts(replay_data),
+                next_q_values,
+                next_sample.log_prob,
+                alpha_prime,
+            )
+        current_q_values = self.critic(replay_data.observations, replay_data.actions)
         return critic_loss(current_q_values, target_q_values), {}
 
     def learn(

@@ -5,10 +5,10 @@ from sb3_contrib import CrossQ
 from sb3_contrib.crossq.policies import CrossQPolicy
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, ReplayBufferSamples, Schedule
 
 from sb3_meso.common.mixin import MeSOMixin
-from sb3_meso.meso.objective import critic_loss, critic_target
+from sb3_meso.common.objective import critic_loss, critic_target, min_over_critics
 
 SelfMeSOCrossQ = TypeVar("SelfMeSOCrossQ", bound="MeSOCrossQ")
 
@@ -69,7 +69,7 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
 
     policy: CrossQPolicy
     # CrossQ samples the next-state action before the actor's action
-    _draws_next_action_first = True
+    _policy_draw_order = ("next_state", "actor")
 
     def __init__(
         self,
@@ -107,9 +107,7 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        self._set_meso_parameters(
-            beta, alpha_prime_weight, alpha_prime_schedule, ratio_clip, n_ratio_samples, forward_kl_gradient
-        )
+        self._set_meso_parameters(locals())
         super().__init__(
             policy,
             env,
@@ -149,19 +147,10 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
 
     def _q_estimate(self, observations: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """``Qmin(s, a) = min_j Q_j(s, a)`` (read in the actor loss, with the critics' batch norm in evaluation mode)."""
-        q_values, _ = th.min(th.cat(self.critic(observations, actions), dim=1), dim=1, keepdim=True)
-        return q_values
+        return min_over_critics(th.cat(self.critic(observations, actions), dim=1))
 
     def _critic_loss(
-        self,
-        observations: PyTorchObs,
-        actions: th.Tensor,
-        next_observations: PyTorchObs,
-        rewards: th.Tensor,
-        dones: th.Tensor,
-        discounts: th.Tensor | float,
-        next_noise: th.Tensor | None,
-        alpha_prime: th.Tensor,
+        self, replay_data: ReplayBufferSamples, next_noise: th.Tensor | None, alpha_prime: th.Tensor
     ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """
         CrossQ's critic loss, with ``alpha'`` in the target (Eq. 17): one forward pass over ``(s, a)`` and
@@ -169,16 +158,21 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
         """
         with th.no_grad():
             self.actor.set_bn_training_mode(False)
-            next_sample = self._sample_policy(next_observations, next_noise)
-        all_observations = th.cat([observations, next_observations], dim=0)
-        all_actions = th.cat([actions, next_sample.actions], dim=0)
+            next_sample = self._sample_policy(replay_data.next_observations, next_noise)
+        all_observations = th.cat([replay_data.observations, replay_data.next_observations], dim=0)
+        all_actions = th.cat([replay_data.actions, next_sample.actions], dim=0)
         self.critic.set_bn_training_mode(True)
         all_q_values = th.cat(self.critic(all_observations, all_actions), dim=1)
         self.critic.set_bn_training_mode(False)
-        current_q_values, next_q_values = th.split(all_q_values, actions.shape[0], dim=0)
+        current_q_values, next_q_values = th.split(all_q_values, replay_data.actions.shape[0], dim=0)
         with th.no_grad():
             target_q_values = critic_target(
-                rewards, dones, discounts, next_q_values.detach(), next_sample.log_prob, alpha_prime
+                replay_data.rewards,
+                replay_data.dones,
+                self._discounts(replay_data),
+                next_q_values.detach(),
+                next_sample.log_prob,
+                alpha_prime,
             )
         # (batch, n_critics) -> one (batch, 1) column per critic
         return critic_loss(current_q_values.T[..., None], target_q_values), {}

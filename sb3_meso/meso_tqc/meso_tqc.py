@@ -6,10 +6,10 @@ from sb3_contrib.common.utils import quantile_huber_loss
 from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, ReplayBufferSamples, Schedule
 
 from sb3_meso.common.mixin import MeSOMixin
-from sb3_meso.meso.objective import truncated_quantile_target
+from sb3_meso.common.objective import truncated_quantile_target
 
 SelfMeSOTQC = TypeVar("SelfMeSOTQC", bound="MeSOTQC")
 
@@ -110,10 +110,7 @@ class MeSOTQC(MeSOMixin, TQC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        self._set_meso_parameters(
-            beta, alpha_prime_weight, alpha_prime_schedule, ratio_clip, n_ratio_samples, forward_kl_gradient
-        )
-        self._set_compile_parameters(compile_update, bf16_matmul)
+        self._set_meso_parameters(locals())
         super().__init__(
             policy,
             env,
@@ -151,25 +148,23 @@ class MeSOTQC(MeSOMixin, TQC):
         return self.critic(observations, actions).mean(dim=2).mean(dim=1, keepdim=True)
 
     def _critic_loss(
-        self,
-        observations: PyTorchObs,
-        actions: th.Tensor,
-        next_observations: PyTorchObs,
-        rewards: th.Tensor,
-        dones: th.Tensor,
-        discounts: th.Tensor | float,
-        next_noise: th.Tensor | None,
-        alpha_prime: th.Tensor,
+        self, replay_data: ReplayBufferSamples, next_noise: th.Tensor | None, alpha_prime: th.Tensor
     ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """TQC's quantile Huber loss against the truncated target atoms, with ``alpha'`` in them (Eq. 17)."""
         with th.no_grad():
-            next_sample = self._sample_policy(next_observations, next_noise)
-            next_quantiles = self.critic_target(next_observations, next_sample.actions)
+            next_sample = self._sample_policy(replay_data.next_observations, next_noise)
+            next_quantiles = self.critic_target(replay_data.next_observations, next_sample.actions)
             n_target_quantiles = self.critic.quantiles_total - self.top_quantiles_to_drop_per_net * self.critic.n_critics
             target_quantiles = truncated_quantile_target(
-                rewards, dones, discounts, next_quantiles, n_target_quantiles, next_sample.log_prob, alpha_prime
+                replay_data.rewards,
+                replay_data.dones,
+                self._discounts(replay_data),
+                next_quantiles,
+                n_target_quantiles,
+                next_sample.log_prob,
+                alpha_prime,
             )
-        current_quantiles = self.critic(observations, actions)
+        current_quantiles = self.critic(replay_data.observations, replay_data.actions)
         # Not summed over the quantile dimension, as in TQC
         return quantile_huber_loss(current_quantiles, target_quantiles, sum_over_quantiles=False), {}
 

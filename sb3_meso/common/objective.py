@@ -43,6 +43,24 @@ def squashed_log_prob(gaussian_actions: th.Tensor, actions: th.Tensor, mean: th.
     return gaussian_log_prob(gaussian_actions, mean, std) - th.log(1 - actions**2 + TANH_EPSILON).sum(dim=-1)
 
 
+def reparameterised_sample(mean: th.Tensor, std: th.Tensor, noise: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """
+    ``a = tanh(u)``, ``u = mean + noise * std`` (``torch.distributions.Normal.rsample`` with the standard-normal
+    ``noise`` drawn outside), and ``log pi(a|s)``, for ``noise`` of any leading shape broadcastable against ``mean``.
+
+    :return: ``(u, a, log pi(a|s))``, the log-prob summed over the action dimension
+    """
+    gaussian_actions = mean + noise * std
+    actions = th.tanh(gaussian_actions)
+    return gaussian_actions, actions, squashed_log_prob(gaussian_actions, actions, mean, std)
+
+
+def min_over_critics(q_values: th.Tensor) -> th.Tensor:
+    """``Qmin(s, a) = min_j Q_j(s, a)``: ``(batch, n_critics)`` -> ``(batch, 1)`` (SAC's clipped double-Q)."""
+    min_q_values, _ = th.min(q_values, dim=1, keepdim=True)
+    return min_q_values
+
+
 def temperature_loss(log_ent_coef: th.Tensor, log_prob: th.Tensor, target_entropy: float) -> th.Tensor:
     """SAC's temperature loss ``-mean(log alpha * (log pi(a|s) + target_entropy))``, unchanged by MeSO."""
     return -(log_ent_coef * (log_prob + target_entropy).detach()).mean()
@@ -66,9 +84,8 @@ def critic_target(
     :param next_log_prob: ``log pi(a'|s')``, ``(batch, 1)``
     :param alpha_prime: the critic target's entropy coefficient ``alpha'``
     """
-    next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
-    next_q_values = next_q_values - alpha_prime * next_log_prob
-    return rewards + (1 - dones) * discounts * next_q_values
+    soft_next_values = min_over_critics(next_q_values) - alpha_prime * next_log_prob
+    return rewards + (1 - dones) * discounts * soft_next_values
 
 
 def truncated_quantile_target(
@@ -116,7 +133,8 @@ def importance_ratio(
     with ``log Z(s)`` estimated by self-normalised importance sampling over ``K`` actions ``a_1..a_K ~ pi(.|s)``.
 
     :param log_prob: ``log pi(a_k|s)``, shape ``(K, batch)``
-    :param q_values: ``Qmin(s, a_k)``, shape ``(K, batch)``
+    :param q_values: the critic's Q estimate at ``(s, a_k)`` (``Qmin`` for twin critics, the mean quantile for
+        TQC's), shape ``(K, batch)``
     :param ent_coef: the temperature ``alpha``
     :param ratio_clip: ``(lo, hi)``
     :return: ``w`` clipped to ``[lo, hi]`` (shape ``(batch, 1)``, no gradient) and the fraction of states whose
@@ -165,7 +183,7 @@ def forward_kl_log_prob(
 
 def actor_loss(
     log_prob: th.Tensor,
-    min_q_values: th.Tensor,
+    q_values: th.Tensor,
     ent_coef: th.Tensor,
     beta: float,
     ratio: th.Tensor | None,
@@ -173,20 +191,21 @@ def actor_loss(
 ) -> th.Tensor:
     """
     Eq. (15)/(16), multiplied through by ``alpha`` as SAC does:
-    ``mean(alpha log pi(a_1|s) - Qmin(s, a_1) - beta alpha w log pi_phi(a_1|s))``.
+    ``mean(alpha log pi(a_1|s) - Q(s, a_1) - beta alpha w log pi_phi(a_1|s))``.
 
     The first two terms are SAC's actor loss, differentiated through the reparameterised action ``a_1``.
     The last is the forward-KL term, with the ratio ``w`` held fixed; ``forward_kl_log_prob`` carries its
     gradient (see :func:`forward_kl_log_prob`). With ``beta = 0`` it is left out, so the loss is SAC's to the bit.
 
     :param log_prob: ``log pi(a_1|s)``, shape ``(batch, 1)``
-    :param min_q_values: ``Qmin(s, a_1)``, shape ``(batch, 1)``
+    :param q_values: the critic's Q estimate at ``(s, a_1)``, shape ``(batch, 1)``: ``Qmin = min_j Q_j`` for twin
+        critics (SAC, CrossQ), the mean over all quantiles for TQC's
     :param ent_coef: the temperature ``alpha``
     :param beta: the forward KL's weight
     :param ratio: ``w``, shape ``(batch, 1)`` (``None`` when ``beta = 0``)
     :param forward_kl_log_prob: the forward-KL term's ``log pi_phi(a_1|s)`` (``None`` when ``beta = 0``)
     """
-    loss = ent_coef * log_prob - min_q_values
+    loss = ent_coef * log_prob - q_values
     if beta > 0:
         assert ratio is not None and forward_kl_log_prob is not None
         loss = loss - beta * ent_coef * ratio * forward_kl_log_prob

@@ -1,0 +1,86 @@
+"""
+How MeSO's losses go through ``torch.compile``, and the bf16 matrix products.
+
+Each loss (critic, actor) is compiled on its own, forward and backward together (AOTAutograd), as LeanRL does;
+the optimizer steps and the random draws stay eager. ``docs/performance.md`` has the measurements behind the
+settings below. The compiler's modules are imported only when a loss is compiled, so that ``import sb3_meso``
+(and every run with ``compile_update=False``) does not pay for them.
+"""
+
+import contextlib
+import os
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import torch as th
+
+# Set to 0 to make ``compile_update=None`` (the default) mean eager in every process, e.g. a test suite's workers.
+COMPILE_UPDATE_ENV = "SB3_MESO_COMPILE_UPDATE"
+
+
+def compile_requested(compile_update: bool | None) -> bool:
+    """What ``compile_update`` asks for: ``None`` means on, unless ``SB3_MESO_COMPILE_UPDATE=0``."""
+    if compile_update is None:
+        return os.environ.get(COMPILE_UPDATE_ENV, "1") != "0"
+    return compile_update
+
+
+def _save_forward_values_partitioner() -> Any:
+    """
+    AOTAutograd's default partitioner, as an inductor custom partitioner: the backward pass reads the values the
+    forward pass computed.
+
+    Inductor's own (min-cut) partitioner saves the 1-byte ReLU masks of the frozen critic in the actor loss
+    instead of its activations, and inductor's CPU kernels write 1-byte tensors slowly: a ``(2, 256, 256)`` mask
+    took 1.9 ms compiled against 0.09 ms eager here (torch 2.13, AVX-512), which made the compiled step slower
+    than the eager one.
+    """
+    from functorch.compile import default_partition
+    from torch._inductor.custom_graph_pass import CustomPartitionerFn
+
+    class SaveForwardValues(CustomPartitionerFn):
+        def __call__(
+            self, gm: th.fx.GraphModule, joint_inputs: Any, **kwargs: Any
+        ) -> tuple[th.fx.GraphModule, th.fx.GraphModule]:
+            kwargs.pop("compiler", None)
+            return default_partition(gm, joint_inputs, **kwargs)
+
+        def uuid(self) -> str:
+            return "sb3_meso.SaveForwardValues"
+
+    return SaveForwardValues()
+
+
+def compile_loss(loss: Callable[..., Any], device: th.device) -> Callable[..., Any]:
+    """
+    ``loss`` through ``torch.compile``: fixed shapes (the batch size does not change), and on CUDA the
+    ``"reduce-overhead"`` mode (CUDA graphs), which removes the per-kernel launch cost there.
+    """
+    if device.type == "cuda":
+        return th.compile(loss, dynamic=False, mode="reduce-overhead")
+    return th.compile(loss, dynamic=False, options={"custom_partitioner_fn": _save_forward_values_partitioner()})
+
+
+def check_bf16_matmul(device: th.device) -> None:
+    """Raise ``ValueError`` where ``bf16_matmul=True`` cannot run: off the CPU, or on a CPU without bf16 instructions."""
+    if device.type != "cpu":
+        raise ValueError(f"`bf16_matmul` runs on the CPU (oneDNN), not on {device}")
+    if not th.ops.mkldnn._is_mkldnn_bf16_supported():
+        raise ValueError("`bf16_matmul`: this CPU has no bf16 matrix instructions (AMX or AVX-512-BF16)")
+
+
+@contextlib.contextmanager
+def bf16_float32_matmuls() -> Iterator[None]:
+    """float32 matrix products computed by oneDNN in bf16 (fp32 inputs, outputs and accumulation), then restored."""
+    matmul = th.backends.mkldnn.matmul  # type: ignore[attr-defined]
+    previous = matmul.fp32_precision
+    matmul.fp32_precision = "bf16"
+    try:
+        yield
+    finally:
+        matmul.fp32_precision = previous
+
+
+def matmul_precision(bf16_matmul: bool) -> contextlib.AbstractContextManager[None]:
+    """The context a gradient step's losses run in: bf16 products where ``bf16_matmul``, else unchanged."""
+    return bf16_float32_matmuls() if bf16_matmul else contextlib.nullcontext()

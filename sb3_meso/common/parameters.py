@@ -1,0 +1,131 @@
+"""
+MeSO's own constructor arguments: one table of checks, read both by the constructors (bad input fails before any
+environment is built) and by ``check_parameters`` (``sb3-meso compare`` runs it on a grid's hyperparameters
+before any run starts).
+"""
+
+import math
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.type_aliases import Schedule
+
+from sb3_meso.common.objective import FORWARD_KL_GRADIENTS
+
+ALPHA_PRIME_SCHEDULES = ("linear", "constant")
+
+
+def _check_non_negative(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"`{name}` must be a finite float >= 0, got {value!r}")
+    return float(value)
+
+
+def _check_ratio_clip(name: str, ratio_clip: Any) -> tuple[float, float]:
+    message = f"`{name}` must be a pair (lo, hi) of floats with 0 < lo <= 1 <= hi, got {ratio_clip!r}"
+    try:
+        lo, hi = (float(bound) for bound in ratio_clip)
+    except (TypeError, ValueError):
+        raise ValueError(message) from None
+    if not (0.0 < lo <= 1.0 <= hi < math.inf):
+        raise ValueError(message)
+    return lo, hi
+
+
+def _check_positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"`{name}` must be an int >= 1, got {value!r}")
+    return int(value)
+
+
+def _check_forward_kl_gradient(name: str, value: Any) -> str:
+    if not isinstance(value, str) or value not in FORWARD_KL_GRADIENTS:
+        raise ValueError(f"`{name}` must be one of {FORWARD_KL_GRADIENTS}, got {value!r}")
+    return value
+
+
+def _check_bool(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"`{name}` must be a bool, got {value!r}")
+    return value
+
+
+def _check_optional_bool(name: str, value: Any) -> bool | None:
+    if value is not None and not isinstance(value, bool):
+        raise ValueError(f"`{name}` must be a bool or None, got {value!r}")
+    return value
+
+
+def schedule_multiplier(schedule: Schedule, progress_remaining: float) -> float:
+    """A callable ``alpha_prime_schedule``'s value, which must be a finite number >= 0 (``alpha'`` is an entropy weight)."""
+    try:
+        value = float(schedule(progress_remaining))
+    except Exception as error:
+        raise ValueError(
+            f"`alpha_prime_schedule` raised {type(error).__name__}: {error} at progress_remaining={progress_remaining}"
+        ) from error
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(
+            f"`alpha_prime_schedule` returned {value!r} at progress_remaining={progress_remaining}; "
+            "it must return a finite number >= 0"
+        )
+    return value
+
+
+def _check_alpha_prime_schedule(name: str, schedule: Any) -> str | Schedule:
+    if isinstance(schedule, str) and schedule in ALPHA_PRIME_SCHEDULES:
+        return schedule
+    if callable(schedule):
+        # Probed now, so that a broken schedule fails before any environment step is spent
+        for progress_remaining in (1.0, 0.5, 0.0):
+            schedule_multiplier(schedule, progress_remaining)
+        return schedule
+    raise ValueError(
+        f"`{name}` must be one of {ALPHA_PRIME_SCHEDULES} or a callable progress_remaining -> multiplier, got {schedule!r}"
+    )
+
+
+# Each of MeSO's arguments and its check: ``check(name, value)`` returns the value to store or raises ValueError.
+PARAMETER_CHECKS: dict[str, Callable[[str, Any], Any]] = {
+    "beta": _check_non_negative,
+    "alpha_prime_weight": _check_non_negative,
+    "alpha_prime_schedule": _check_alpha_prime_schedule,
+    "ratio_clip": _check_ratio_clip,
+    "n_ratio_samples": _check_positive_int,
+    "forward_kl_gradient": _check_forward_kl_gradient,
+    "compile_update": _check_optional_bool,
+    "bf16_matmul": _check_bool,
+}
+
+
+def checked_parameters(parameters: dict[str, Any]) -> dict[str, Any]:
+    """
+    ``parameters`` (MeSO's own arguments, by name) as they are stored, or ``ValueError`` at the first bad value.
+    Warns where valid values do not give the paper's objective.
+    """
+    checked = {name: PARAMETER_CHECKS[name](name, value) for name, value in parameters.items()}
+    # With beta = 0 the ratio does not enter the loss, so there is nothing to warn about.
+    if checked.get("n_ratio_samples") == 1 and checked.get("beta", 0.0) > 0:
+        warnings.warn(
+            "MeSO: n_ratio_samples=1 cannot estimate log Z(s), so the importance ratio pi_Q/pi is always 1. Under "
+            "forward_kl_gradient='score' (the default) the forward-KL term then has zero expected gradient and only "
+            "adds noise; under 'pathwise' it scales the entropy bonus to alpha (1 - beta). Use n_ratio_samples >= 2 "
+            "for the paper's objective.",
+            UserWarning,
+            stacklevel=4,
+        )
+    return checked
+
+
+def parameter_errors(parameters: dict[str, Any]) -> list[str]:
+    """One message per bad value among MeSO's arguments in ``parameters`` (other names are ignored)."""
+    errors = []
+    for name, value in parameters.items():
+        if name in PARAMETER_CHECKS:
+            try:
+                PARAMETER_CHECKS[name](name, value)
+            except ValueError as error:
+                errors.append(str(error))
+    return errors

@@ -1,0 +1,140 @@
+"""The package's layout: which module may import which, and each module importable on its own."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import sb3_meso
+
+PACKAGE_DIR = Path(sb3_meso.__file__).parent
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE_DIR.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {module_name(path): path for path in sorted(PACKAGE_DIR.rglob("*.py"))}
+
+
+def imported_modules(path: Path) -> set[str]:
+    """The package's modules that ``path`` imports, anywhere in the file (function-level imports included)."""
+    imported = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            # ``from package import module`` imports the module; ``from module import name`` the module
+            names = [f"{node.module}.{alias.name}" for alias in node.names] + [node.module]
+        else:
+            continue
+        imported.update(name for name in names if name in MODULES)
+    # ``from a.b import c`` where c is a module: the edge is to a.b.c, not (also) to the package a.b
+    return {name for name in imported if not any(other.startswith(name + ".") for other in imported)}
+
+
+IMPORTS = {name: imported_modules(path) for name, path in MODULES.items()}
+
+
+def algorithm_folders() -> set[str]:
+    """The sub-packages that define a MeSO algorithm class (a subclass of ``MeSOMixin``)."""
+    folders = set()
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and any(getattr(base, "id", None) == "MeSOMixin" for base in node.bases):
+                folders.add(name.rsplit(".", 1)[0])
+    return folders
+
+
+def folder_of(module: str) -> str:
+    return module if MODULES[module].name == "__init__.py" else module.rsplit(".", 1)[0]
+
+
+def test_the_algorithm_folders_are_found():
+    assert algorithm_folders() == {"sb3_meso.meso", "sb3_meso.meso_tqc", "sb3_meso.meso_crossq"}
+
+
+def layout_violations(imports: dict[str, set[str]], folders: set[str]) -> list[str]:
+    """Arrows from ``common/`` to an algorithm folder, and between two algorithm folders."""
+    wrong = []
+    for module, imported in imports.items():
+        source = folder_of(module)
+        for target in imported:
+            target_folder = folder_of(target)
+            if source == "sb3_meso.common" and target_folder in folders:
+                wrong.append(f"{module} -> {target} (common/ imports an algorithm)")
+            if source in folders and target_folder in folders and target_folder != source:
+                wrong.append(f"{module} -> {target} (sideways between algorithms)")
+    return wrong
+
+
+def import_cycles(imports: dict[str, set[str]]) -> list[str]:
+    """The cycles a depth-first search over the imports meets (a back edge is a cycle)."""
+    state: dict[str, str] = {}
+    cycles = []
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = "open"
+        for target in sorted(imports[module]):
+            if state.get(target) == "open":
+                cycles.append(" -> ".join([*path[path.index(target) :], target]))
+            elif target not in state:
+                visit(target, [*path, target])
+        state[module] = "done"
+
+    for module in imports:
+        if module not in state:
+            visit(module, [module])
+    return cycles
+
+
+def test_common_imports_no_algorithm_folder_and_algorithm_folders_not_each_other():
+    assert layout_violations(IMPORTS, algorithm_folders()) == []
+
+
+def test_no_import_cycle():
+    assert import_cycles(IMPORTS) == []
+
+
+def test_the_checks_catch_a_wrong_arrow_and_a_cycle():
+    backwards = {**IMPORTS, "sb3_meso.common.objective": {"sb3_meso.meso.policies"}}
+    sideways = {**IMPORTS, "sb3_meso.meso_tqc.meso_tqc": {"sb3_meso.meso.meso"}}
+    folders = algorithm_folders()
+    assert layout_violations(backwards, folders) == [
+        "sb3_meso.common.objective -> sb3_meso.meso.policies (common/ imports an algorithm)"
+    ]
+    assert layout_violations(sideways, folders) == [
+        "sb3_meso.meso_tqc.meso_tqc -> sb3_meso.meso.meso (sideways between algorithms)"
+    ]
+    assert import_cycles({**IMPORTS, "sb3_meso.common.objective": {"sb3_meso.common.mixin"}}) != []
+
+
+def test_the_checks_see_imports():
+    """The scan is not blind: it finds the arrows that do exist."""
+    assert "sb3_meso.common.mixin" in IMPORTS["sb3_meso.meso.meso"]
+    assert "sb3_meso.common.objective" in IMPORTS["sb3_meso.meso_tqc.meso_tqc"]
+    assert "sb3_meso.common.compilation" in IMPORTS["sb3_meso.common.mixin"]
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_each_module_imports_on_its_own(module):
+    result = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+
+
+def test_import_loads_no_compiler():
+    compiler = "('functorch.compile', 'torch._inductor', 'torch._dynamo')"
+    code = (
+        "import sys\n"
+        "from sb3_meso import MeSO\n"
+        f"print([m for m in {compiler} if m in sys.modules])\n"
+        "MeSO('MlpPolicy', 'Pendulum-v1', compile_update=False)\n"
+        # torch's optimizers load dynamo themselves (SB3's SAC does the same); the compiler's partitioner stays out
+        "print('functorch.compile' in sys.modules)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split("\n")[:2] == ["[]", "False"]
