@@ -35,6 +35,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -235,7 +236,11 @@ class PaperMetricsCallback(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        # May be called twice (the zoo's ExperimentManager calls its first callback's on_training_end again).
+        # May be called twice: the zoo's ExperimentManager calls its first callback's on_training_end again, from a
+        # ``finally``. When training raised (a TrainingDivergedError, say), evaluating the stopped model would only
+        # bury that error under the evaluation's own.
+        if sys.exc_info()[1] is not None:
+            return
         if self._last_eval_timestep != self.num_timesteps:
             self.evaluate()
 

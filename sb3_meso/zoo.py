@@ -9,14 +9,18 @@ PyBullet tasks of the paper when ``pybullet-envs-gymnasium`` (extra ``sb3-meso[p
 ``python -m sb3_meso.train`` / ``python -m sb3_meso.enjoy`` call it, then run the zoo's own scripts.
 """
 
+import ast
+import contextlib
 import importlib
 import sys
-from collections.abc import Callable
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import optuna
+import yaml
 
 from sb3_meso.meso import MeSO
 from sb3_meso.meso_crossq import MeSOCrossQ
@@ -156,9 +160,79 @@ def register_meso_in_zoo() -> None:
     register_pybullet_envs()
 
 
+def _is_literal_kwargs(text: str) -> bool:
+    """Whether ``text`` is a dict of literals, ``{...}`` or ``dict(key=literal, ...)``: safe for the zoo to ``eval``."""
+    try:
+        expression = ast.parse(text, mode="eval").body
+        if isinstance(expression, ast.Dict):
+            ast.literal_eval(expression)
+            return True
+        if isinstance(expression, ast.Call) and isinstance(expression.func, ast.Name) and expression.func.id == "dict":
+            for keyword in expression.keywords:
+                if keyword.arg is None:
+                    return False
+                ast.literal_eval(keyword.value)
+            return not expression.args
+    except (SyntaxError, ValueError, TypeError):
+        pass
+    return False
+
+
+class ZooFilesLoader(yaml.SafeLoader):
+    """
+    A YAML loader for the files the zoo writes into a log folder (``config.yml``, ``args.yml``): plain YAML plus the
+    two Python tags that ``yaml.dump`` gives those files, an ``OrderedDict`` and a tuple. Any other Python tag (which
+    ``yaml.UnsafeLoader``, the zoo's own choice, would execute) is refused with ``yaml.constructor.ConstructorError``,
+    and so is a ``normalize`` string that is not a dict of literals (the zoo's ``enjoy`` passes it to ``eval``).
+    """
+
+    def construct_document(self, node: yaml.Node) -> Any:
+        document = super().construct_document(node)
+        normalize = document.get("normalize") if isinstance(document, dict) else None
+        if isinstance(normalize, str) and not _is_literal_kwargs(normalize):
+            raise yaml.constructor.ConstructorError(
+                None, None, f"`normalize: {normalize!r}` is not a dict of literals, which the zoo would eval", node.start_mark
+            )
+        return document
+
+
+def _construct_ordered_dict(loader: yaml.SafeLoader, node: yaml.Node) -> OrderedDict:
+    # ``yaml.dump(OrderedDict(...))`` writes ``!!python/object/apply:collections.OrderedDict`` with one argument,
+    # the list of (key, value) pairs
+    if not isinstance(node, yaml.SequenceNode) or len(node.value) != 1:
+        raise yaml.constructor.ConstructorError(None, None, "an OrderedDict must hold one list of pairs", node.start_mark)
+    pairs = loader.construct_sequence(node.value[0], deep=True)
+    return OrderedDict((key, value) for key, value in pairs)
+
+
+def _construct_tuple(loader: yaml.SafeLoader, node: yaml.Node) -> tuple:
+    assert isinstance(node, yaml.SequenceNode)
+    return tuple(loader.construct_sequence(node, deep=True))
+
+
+ZooFilesLoader.add_constructor("tag:yaml.org,2002:python/object/apply:collections.OrderedDict", _construct_ordered_dict)
+ZooFilesLoader.add_constructor("tag:yaml.org,2002:python/tuple", _construct_tuple)
+
+
+@contextlib.contextmanager
+def zoo_files_loaded_safely() -> Iterator[None]:
+    """
+    While it lasts, the zoo's ``yaml.load(..., Loader=yaml.UnsafeLoader)`` calls (``enjoy``, ``record_video``,
+    ``get_saved_hyperparams``) read with :class:`ZooFilesLoader`: a log folder from elsewhere cannot run code here.
+    ``yaml.UnsafeLoader`` is restored afterwards.
+    """
+    unsafe_loader = yaml.UnsafeLoader
+    yaml.UnsafeLoader = ZooFilesLoader  # type: ignore[misc]
+    try:
+        yield
+    finally:
+        yaml.UnsafeLoader = unsafe_loader  # type: ignore[misc]
+
+
 def run_zoo_command(command: Callable[[], None], prog: str, argv: list[str]) -> None:
     """
-    Run a zoo command that parses ``sys.argv`` (``rl_zoo3.train.train``, ``rl_zoo3.enjoy.enjoy``) on ``argv``.
+    Run a zoo command that parses ``sys.argv`` (``rl_zoo3.train.train``, ``rl_zoo3.enjoy.enjoy``) on ``argv``, with
+    the zoo's files read by :class:`ZooFilesLoader`.
 
     :param command: the zoo's function
     :param prog: program name shown in its messages
@@ -167,6 +241,7 @@ def run_zoo_command(command: Callable[[], None], prog: str, argv: list[str]) -> 
     saved_argv = sys.argv
     sys.argv = [prog, *argv]
     try:
-        command()
+        with zoo_files_loaded_safely():
+            command()
     finally:
         sys.argv = saved_argv

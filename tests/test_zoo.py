@@ -17,6 +17,7 @@ from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
 from sb3_meso.zoo import (
     PYBULLET_ENV_IDS,
     PYBULLET_EXTRA,
+    ZooFilesLoader,
     default_conf_file,
     meso_hyperparams_path,
     register_meso_in_zoo,
@@ -52,7 +53,7 @@ def run_module(module: str, flags: str, *args: str, cwd: Path) -> subprocess.Com
 def load_zoo_yaml(path: Path) -> dict:
     """Read a zoo file (``config.yml`` and ``args.yml`` are OrderedDict dumps) as a plain dict."""
     with open(path) as file:
-        return dict(yaml.load(file, Loader=yaml.UnsafeLoader))
+        return dict(yaml.load(file, Loader=ZooFilesLoader))
 
 
 def load_meso_yml() -> dict:
@@ -374,3 +375,56 @@ def test_wheel_ships_meso_yml(tmp_path: Path):
     assert package_file.resolve().is_relative_to(target.resolve())
     assert yml_path.resolve().is_relative_to(target.resolve())
     assert yml_path.read_text() == meso_hyperparams_path().read_text()
+
+
+def test_enjoy_runs_no_code_from_a_log_folder(tmp_path: Path):
+    """A ``config.yml`` with a Python tag that the zoo's UnsafeLoader would execute is refused, and nothing runs."""
+    run_dir = tmp_path / "logs" / "meso" / "Pendulum-v1_1"
+    (run_dir / "Pendulum-v1").mkdir(parents=True)
+    MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8])).save(run_dir / "Pendulum-v1.zip")
+    marker = tmp_path / "pwned"
+    (run_dir / "Pendulum-v1" / "config.yml").write_text(f"!!python/object/apply:os.system ['touch {marker}']\n")
+    command = [sys.executable, "-m", "sb3_meso.enjoy", "--algo", "meso", "--env", "Pendulum-v1", "-f", str(tmp_path / "logs")]
+    result = subprocess.run(
+        [*command, "-n", "5", "--no-render"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert not marker.exists()
+    assert result.returncode != 0 and "python/object/apply:os.system" in result.stderr
+    # and yaml's own loader is the zoo's again afterwards, in-process
+    from sb3_meso.zoo import zoo_files_loaded_safely
+
+    with zoo_files_loaded_safely():
+        assert yaml.UnsafeLoader is ZooFilesLoader
+    assert yaml.UnsafeLoader is not ZooFilesLoader
+
+
+@pytest.mark.parametrize(
+    "normalize, accepted",
+    [
+        ("dict(norm_obs=True, norm_reward=False)", True),
+        ("{'norm_obs': True}", True),
+        ("__import__('os').system('true')", False),
+        ("dict(norm_obs=print('x'))", False),
+        ("dict(**x)", False),
+    ],
+)
+def test_the_safe_loader_refuses_a_normalize_string_that_is_code(normalize, accepted):
+    text = yaml.dump({"normalize": normalize})
+    if accepted:
+        assert yaml.load(text, Loader=ZooFilesLoader)["normalize"] == normalize
+    else:
+        with pytest.raises(yaml.constructor.ConstructorError, match="not a dict of literals"):
+            yaml.load(text, Loader=ZooFilesLoader)
+
+
+def test_the_safe_loader_reads_what_the_zoo_writes():
+    from collections import OrderedDict
+
+    written = yaml.dump(OrderedDict([("env_kwargs", {"a": 1}), ("pair", (1, 2)), ("policy", "MlpPolicy")]))
+    assert yaml.load(written, Loader=ZooFilesLoader) == OrderedDict(
+        [("env_kwargs", {"a": 1}), ("pair", (1, 2)), ("policy", "MlpPolicy")]
+    )

@@ -55,10 +55,18 @@ def compile_loss(loss: Callable[..., Any], device: th.device) -> Callable[..., A
     """
     ``loss`` through ``torch.compile``: fixed shapes (the batch size does not change), and on CUDA the
     ``"reduce-overhead"`` mode (CUDA graphs), which removes the per-kernel launch cost there.
+
+    The first ``torch.compile`` of a process turns off ``torch.distributions``' argument checks for the whole
+    process (dynamo's ``TorchPatcher``); they are restored here, so that compiling MeSO's losses changes nothing
+    else that runs in the process (SB3's rollouts check their distributions' arguments as before).
     """
-    if device.type == "cuda":
-        return th.compile(loss, dynamic=False, mode="reduce-overhead")
-    return th.compile(loss, dynamic=False, options={"custom_partitioner_fn": _save_forward_values_partitioner()})
+    validate_args = th.distributions.Distribution._validate_args
+    try:
+        if device.type == "cuda":
+            return th.compile(loss, dynamic=False, mode="reduce-overhead")
+        return th.compile(loss, dynamic=False, options={"custom_partitioner_fn": _save_forward_values_partitioner()})
+    finally:
+        th.distributions.Distribution.set_default_validate_args(validate_args)
 
 
 def check_bf16_matmul(device: th.device) -> None:

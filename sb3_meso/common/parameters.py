@@ -10,6 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import torch as th
 from stable_baselines3.common.type_aliases import Schedule
 
 from sb3_meso.common.objective import FORWARD_KL_GRADIENTS
@@ -17,18 +18,23 @@ from sb3_meso.common.objective import FORWARD_KL_GRADIENTS
 ALPHA_PRIME_SCHEDULES = ("linear", "constant")
 
 
+def _is_real_number(value: Any) -> bool:
+    """An int or float (NumPy's too), not a bool and not a string that looks like a number."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
 def _check_non_negative(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not math.isfinite(value) or value < 0:
+    if not _is_real_number(value) or not math.isfinite(value) or value < 0:
         raise ValueError(f"`{name}` must be a finite float >= 0, got {value!r}")
     return float(value)
 
 
 def _check_ratio_clip(name: str, ratio_clip: Any) -> tuple[float, float]:
     message = f"`{name}` must be a pair (lo, hi) of floats with 0 < lo <= 1 <= hi, got {ratio_clip!r}"
-    try:
-        lo, hi = (float(bound) for bound in ratio_clip)
-    except (TypeError, ValueError):
-        raise ValueError(message) from None
+    # A tuple, or the list that a model zip's JSON turns it into; a string or a dict is not a pair of numbers
+    if not isinstance(ratio_clip, (tuple, list)) or len(ratio_clip) != 2 or not all(map(_is_real_number, ratio_clip)):
+        raise ValueError(message)
+    lo, hi = (float(bound) for bound in ratio_clip)
     if not (0.0 < lo <= 1.0 <= hi < math.inf):
         raise ValueError(message)
     return lo, hi
@@ -61,30 +67,42 @@ def _check_optional_bool(name: str, value: Any) -> bool | None:
 def schedule_multiplier(schedule: Schedule, progress_remaining: float) -> float:
     """A callable ``alpha_prime_schedule``'s value, which must be a finite number >= 0 (``alpha'`` is an entropy weight)."""
     try:
-        value = float(schedule(progress_remaining))
+        value = schedule(progress_remaining)
     except Exception as error:
         raise ValueError(
             f"`alpha_prime_schedule` raised {type(error).__name__}: {error} at progress_remaining={progress_remaining}"
         ) from error
-    if not math.isfinite(value) or value < 0:
+    # A 0-d tensor or array is a number too; a string or a bool is not
+    if isinstance(value, (th.Tensor, np.ndarray)) and value.ndim == 0:
+        value = value.item()
+    if not _is_real_number(value) or not math.isfinite(value) or value < 0:
         raise ValueError(
             f"`alpha_prime_schedule` returned {value!r} at progress_remaining={progress_remaining}; "
             "it must return a finite number >= 0"
         )
-    return value
+    return float(value)
 
 
 def _check_alpha_prime_schedule(name: str, schedule: Any) -> str | Schedule:
     if isinstance(schedule, str) and schedule in ALPHA_PRIME_SCHEDULES:
         return schedule
     if callable(schedule):
-        # Probed now, so that a broken schedule fails before any environment step is spent
+        # Probed now, so that a broken schedule fails before any environment step is spent, at the ends and the
+        # middle of the range it receives (the progress is clamped to [0, 1], see ``clamped_progress``)
         for progress_remaining in (1.0, 0.5, 0.0):
             schedule_multiplier(schedule, progress_remaining)
         return schedule
     raise ValueError(
         f"`{name}` must be one of {ALPHA_PRIME_SCHEDULES} or a callable progress_remaining -> multiplier, got {schedule!r}"
     )
+
+
+def clamped_progress(progress_remaining: float) -> float:
+    """
+    SB3's progress remaining, clamped to ``[0, 1]``: it goes below 0 when ``learn`` overshoots its budget (several
+    envs, or ``train_freq`` in episodes), where ``alpha'`` would otherwise turn negative.
+    """
+    return min(max(progress_remaining, 0.0), 1.0)
 
 
 # Each of MeSO's arguments and its check: ``check(name, value)`` returns the value to store or raises ValueError.

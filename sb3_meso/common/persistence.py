@@ -30,20 +30,29 @@ def register_meso_class(cls: type, parent_name: str) -> None:
     MESO_CLASSES_BY_PARENT.setdefault(parent_name, f"{cls.__module__.split('.')[0]}.{cls.__name__}")
 
 
+def _read_data_entry(source: pathlib.Path | io.BufferedIOBase, name: str) -> dict[str, Any]:
+    try:
+        with zipfile.ZipFile(source) as archive:
+            return json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, KeyError, EOFError, json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(
+            f"{name} is not a complete model zip ({type(error).__name__}: {error}): the file may be truncated or "
+            "damaged, or not saved by Stable-Baselines3"
+        ) from error
+
+
 def saved_attributes(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
     """A model zip's ``data`` entry as raw JSON (nothing is deserialised); a file object is rewound."""
     if isinstance(path, io.BufferedIOBase):
         position = path.tell()
         try:
-            with zipfile.ZipFile(path) as archive:
-                return json.loads(archive.read("data"))
+            return _read_data_entry(path, "the file object")
         finally:
             path.seek(position)
     path = pathlib.Path(path)
     if not path.exists() and path.with_suffix(".zip").exists():
         path = path.with_suffix(".zip")
-    with zipfile.ZipFile(path) as archive:
-        return json.loads(archive.read("data"))
+    return _read_data_entry(path, str(path))
 
 
 def load_kwargs(
