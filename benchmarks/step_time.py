@@ -74,7 +74,9 @@ def fill_buffer(model: OffPolicyAlgorithm, n_transitions: int) -> None:
     buffer.pos = n_transitions
 
 
-def prepare(name: str, env_id: str, batch_size: int, net_arch: list[int] | None = None) -> OffPolicyAlgorithm:
+def prepare(
+    name: str, env_id: str, batch_size: int, net_arch: list[int] | None = None, device: str = "cpu"
+) -> OffPolicyAlgorithm:
     algo_class, kwargs = VARIANTS[name]
     kwargs = dict(kwargs)
     policy_kwargs = dict(kwargs.pop("policy_kwargs", {}))
@@ -85,7 +87,7 @@ def prepare(name: str, env_id: str, batch_size: int, net_arch: list[int] | None 
         gym.make(env_id),
         batch_size=batch_size,
         buffer_size=20_000,
-        device="cpu",
+        device=device,
         seed=0,
         policy_kwargs=policy_kwargs,
         **kwargs,
@@ -100,10 +102,12 @@ CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
 
 
 def time_steps(model: OffPolicyAlgorithm, n_steps: int, clock: Callable[[], float] = time.perf_counter) -> float:
-    """Mean milliseconds per ``train(1)`` call over ``n_steps`` calls."""
+    """Mean milliseconds per ``train(1)`` call over ``n_steps`` calls (on CUDA, until the GPU has finished them)."""
     start = clock()
     for _ in range(n_steps):
         model.train(gradient_steps=1, batch_size=model.batch_size)
+    if model.device.type == "cuda":
+        th.cuda.synchronize(model.device)
     return (clock() - start) * 1000 / n_steps
 
 
@@ -116,9 +120,10 @@ def benchmark(
     clock: str = "wall",
     net_arch: list[int] | None = None,
     variants: list[str] | None = None,
+    device: str = "cpu",
 ) -> tuple[dict[str, float], dict[str, float]]:
     """:return: the median ms per step of each variant, and the seconds its first step took (compilation included)"""
-    models = {name: prepare(name, env_id, batch_size, net_arch) for name in variants or VARIANTS}
+    models = {name: prepare(name, env_id, batch_size, net_arch, device) for name in variants or VARIANTS}
     first_step_s = {}
     for name, model in models.items():
         first_step_s[name] = time_steps(model, 1) / 1000
@@ -176,6 +181,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--profile", action="store_true", help="also print a torch-profiler table per variant")
     parser.add_argument(
+        "--device", default="cpu", help="torch device of the networks (cpu, cuda); the replay buffer stays in RAM"
+    )
+    parser.add_argument(
         "--net-arch",
         nargs="+",
         type=int,
@@ -187,7 +195,8 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(args.threads)
     print(
         f"torch {th.__version__}, stable-baselines3 {stable_baselines3.__version__}, sb3-meso {sb3_meso.__version__}, "
-        f"{th.get_num_threads()} torch thread(s), CPU: {cpu_name()}"
+        f"{th.get_num_threads()} torch thread(s), CPU: {cpu_name()}, device: {args.device}"
+        + (f" ({th.cuda.get_device_name(args.device)})" if args.device.startswith("cuda") else "")
     )
     print(
         f"{args.rounds} rounds x {args.steps} steps after {args.warmup} warm-up steps; "
@@ -203,7 +212,15 @@ def main(argv: list[str] | None = None) -> None:
     for env_id in args.envs:
         for batch_size in args.batch_sizes:
             times, first_step_s = benchmark(
-                env_id, batch_size, args.steps, args.rounds, args.warmup, args.clock, args.net_arch, args.variants
+                env_id,
+                batch_size,
+                args.steps,
+                args.rounds,
+                args.warmup,
+                args.clock,
+                args.net_arch,
+                args.variants,
+                args.device,
             )
             baseline = times[args.variants[0]]
             for name, ms in times.items():

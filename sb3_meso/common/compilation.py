@@ -9,6 +9,7 @@ settings below. The compiler's modules are imported only when a loss is compiled
 
 import contextlib
 import os
+import warnings
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -17,11 +18,27 @@ import torch as th
 # Set to 0 to make ``compile_update=None`` (the default) mean eager in every process, e.g. a test suite's workers.
 COMPILE_UPDATE_ENV = "SB3_MESO_COMPILE_UPDATE"
 
+# The device types on which the compiled step has run in the test suite and in a committed benchmark. Elsewhere
+# (CUDA until ``benchmarks/gpu_check.sh`` has run on a GPU and its results are committed) the default is the eager
+# step, and ``compile_update=True`` warns that it is unmeasured.
+COMPILED_STEP_RAN_ON = ("cpu",)
 
-def compile_requested(compile_update: bool | None) -> bool:
-    """What ``compile_update`` asks for: ``None`` means on, unless ``SB3_MESO_COMPILE_UPDATE=0``."""
+
+def compile_requested(compile_update: bool | None, device: th.device) -> bool:
+    """
+    What ``compile_update`` asks for on ``device``: ``None`` means compiled where the compiled step has run
+    (:data:`COMPILED_STEP_RAN_ON`) unless ``SB3_MESO_COMPILE_UPDATE=0``, eager elsewhere.
+    """
     if compile_update is None:
-        return os.environ.get(COMPILE_UPDATE_ENV, "1") != "0"
+        return device.type in COMPILED_STEP_RAN_ON and os.environ.get(COMPILE_UPDATE_ENV, "1") != "0"
+    if compile_update and device.type not in COMPILED_STEP_RAN_ON:
+        cuda_graphs = " with CUDA graphs (mode 'reduce-overhead')" if device.type == "cuda" else ""
+        warnings.warn(
+            f"MeSO: compile_update=True on {device.type} is unmeasured: the compiled step{cuda_graphs} has not run in "
+            "this project's tests on that device; benchmarks/gpu_check.sh checks it against the eager step",
+            UserWarning,
+            stacklevel=4,
+        )
     return compile_update
 
 

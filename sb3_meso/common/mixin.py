@@ -185,7 +185,7 @@ class MeSOMixin:
         if self.bf16_matmul:
             compilation.check_bf16_matmul(self.device)
         self._compiled_critic_loss = self._compiled_actor_loss = None
-        if compilation.compile_requested(self.compile_update):
+        if compilation.compile_requested(self.compile_update, self.device):
             self._compiled_critic_loss = compilation.compile_loss(self._critic_loss, self.device)
             self._compiled_actor_loss = compilation.compile_loss(self._actor_loss, self.device)
 

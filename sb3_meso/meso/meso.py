@@ -92,9 +92,11 @@ class MeSO(MeSOMixin, SAC):
         Both give the same loss value. See ``docs/algorithm.md``.
     :param compile_update: run the critic and actor losses through ``torch.compile`` (forward and backward
         passes; the optimizer steps and random draws stay eager, so the numbers are the eager step's within
-        float32 rounding). ``None`` (default) means ``True`` unless the environment variable
-        ``SB3_MESO_COMPILE_UPDATE`` is ``0``. Compilation happens once, at the first ``train()`` call; if it
-        fails, one warning names the reason and the eager step runs. ``uses_compiled_update`` says which runs.
+        float32 rounding). ``None`` (default) means ``True`` on the CPU unless the environment variable
+        ``SB3_MESO_COMPILE_UPDATE`` is ``0``, and ``False`` on CUDA, where the compiled step (with CUDA graphs)
+        has not been measured yet: ``True`` there is an opt-in that warns so. Compilation happens once, at the
+        first ``train()`` call; if it fails, one warning names the reason and the eager step runs.
+        ``uses_compiled_update`` says which runs.
     :param bf16_matmul: compute the networks' matrix products in bf16 in the gradient step (weights, optimizer
         state, activations and losses stay float32; oneDNN rounds the products' inputs to bf16 and accumulates in
         float32), which CPUs with AMX or AVX-512-BF16 run several times faster. Opt-in: see ``docs/performance.md``

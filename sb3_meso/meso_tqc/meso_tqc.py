@@ -55,8 +55,8 @@ class MeSOTQC(MeSOMixin, TQC):
     :param ratio_clip: ``(lo, hi)`` bounds of the importance ratio, ``0 < lo <= 1 <= hi``
     :param n_ratio_samples: number ``K >= 1`` of actions per state in the ratio's ``log Z(s)`` estimate
     :param forward_kl_gradient: ``"score"`` (the paper's Eq. 16, default) or ``"pathwise"`` (ablation)
-    :param compile_update: run the critic and actor losses through ``torch.compile`` (``None``: on unless the
-        environment variable ``SB3_MESO_COMPILE_UPDATE`` is ``0``), as in :class:`~sb3_meso.MeSO`
+    :param compile_update: run the critic and actor losses through ``torch.compile`` (``None``: on the CPU unless the
+        environment variable ``SB3_MESO_COMPILE_UPDATE`` is ``0``, off on CUDA), as in :class:`~sb3_meso.MeSO`
     :param bf16_matmul: compute the matrix products of the gradient step in bf16 on CPUs with AMX or AVX-512-BF16
     :param stats_window_size: Window size for the rollout logging (episodes)
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
