@@ -1,0 +1,183 @@
+"""Exact checkpoints: a run stopped and resumed ends with the numbers of the same run uninterrupted."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import RecordingLogger
+from sb3_contrib import TQC, CrossQ
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
+from sb3_meso.checkpoint import CheckpointError, ExactCheckpointCallback, checkpoint_dirs, load_checkpoint, resume
+
+OFF_POLICY = dict(learning_starts=50, batch_size=32, policy_kwargs=dict(net_arch=[16, 16]), seed=0)
+CASES = {
+    "meso": (MeSO, dict(OFF_POLICY, compile_update=False)),
+    "meso_compiled": (MeSO, dict(OFF_POLICY, compile_update=True)),
+    "sac": (SAC, OFF_POLICY),
+    "td3": (TD3, OFF_POLICY),
+    "meso_tqc": (MeSOTQC, dict(OFF_POLICY, compile_update=False)),
+    "tqc": (TQC, OFF_POLICY),
+    "meso_crossq": (MeSOCrossQ, OFF_POLICY),
+    "crossq": (CrossQ, OFF_POLICY),
+    "ppo": (PPO, dict(n_steps=64, batch_size=32, n_epochs=2, policy_kwargs=dict(net_arch=[16, 16]), seed=0)),
+}
+TOTAL, FREQ = 400, 100
+
+
+class Crash(BaseCallback):
+    """Stops the process's run at an environment step, as a kill would (everything in memory is dropped after)."""
+
+    def __init__(self, at_step: int):
+        super().__init__()
+        self.at_step = at_step
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.at_step:
+            raise KeyboardInterrupt(f"killed at step {self.num_timesteps}")
+        return True
+
+
+def new_model(case: str, env_id: str, **extra):
+    algo_class, kwargs = CASES[case]
+    # A copy: SB3's constructors write into policy_kwargs
+    return algo_class("MlpPolicy", new_env(env_id), **copy.deepcopy(kwargs), **extra)
+
+
+def new_env(env_id: str):
+    return make_vec_env(env_id, n_envs=1, seed=0)
+
+
+def uninterrupted(case: str, env_id: str, tmp_path, total: int = TOTAL, **extra):
+    model = new_model(case, env_id, **extra)
+    model.set_logger(RecordingLogger())
+    model.learn(total, callback=ExactCheckpointCallback(tmp_path / "uninterrupted", FREQ))
+    return model
+
+
+def interrupted(case: str, env_id: str, tmp_path, crashes: list[int], total: int = TOTAL, **extra):
+    """The run, killed at each step of ``crashes`` and resumed from its checkpoint each time."""
+    algo_class = CASES[case][0]
+    save_path = tmp_path / "interrupted"
+    model = new_model(case, env_id, **extra)
+    model.set_logger(RecordingLogger())
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(total, callback=[ExactCheckpointCallback(save_path, FREQ), Crash(crashes[0])])
+    logged = []
+    for next_crash in [*crashes[1:], None]:
+        del model
+        model, checkpoints = load_checkpoint(save_path, algo_class, new_env(env_id))
+        model.set_logger(RecordingLogger())
+        callbacks = [checkpoints] + ([Crash(next_crash)] if next_crash else [])
+        remaining = model._total_timesteps - model.num_timesteps
+        if next_crash:
+            with pytest.raises(KeyboardInterrupt):
+                model.learn(remaining, callback=callbacks, reset_num_timesteps=False)
+        else:
+            model.learn(remaining, callback=callbacks, reset_num_timesteps=False)
+        logged.append(model.logger.history)
+    return model, logged
+
+
+def assert_same_run(model_a, model_b) -> None:
+    assert model_a.num_timesteps == model_b.num_timesteps and model_a._n_updates == model_b._n_updates
+    params_a, params_b = model_a.get_parameters(), model_b.get_parameters()
+    assert params_a.keys() == params_b.keys()
+    for name in params_a:
+        flat_a = th.utils._pytree.tree_leaves(params_a[name])
+        flat_b = th.utils._pytree.tree_leaves(params_b[name])
+        for leaf_a, leaf_b in zip(flat_a, flat_b, strict=True):
+            if isinstance(leaf_a, th.Tensor):
+                assert th.equal(leaf_a, leaf_b), name
+            else:
+                assert leaf_a == leaf_b, name
+    buffer_a, buffer_b = getattr(model_a, "replay_buffer", None), getattr(model_b, "replay_buffer", None)
+    if buffer_a is not None:
+        assert buffer_a.pos == buffer_b.pos and np.array_equal(buffer_a.observations, buffer_b.observations)
+        assert np.array_equal(buffer_a.rewards, buffer_b.rewards) and np.array_equal(buffer_a.actions, buffer_b.actions)
+    assert np.array_equal(model_a._last_obs, model_b._last_obs)
+
+
+def assert_same_log_tail(full: dict[str, list[float]], resumed: dict[str, list[float]]) -> None:
+    """The values the last resumed piece logged are the uninterrupted run's last ones, bit for bit."""
+    assert resumed and set(resumed) <= set(full)
+    for key, values in resumed.items():
+        assert full[key][-len(values) :] == values, key
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_killed_twice_and_resumed_equals_uninterrupted_pendulum(case, tmp_path):
+    full = uninterrupted(case, "Pendulum-v1", tmp_path)
+    resumed, logged = interrupted(case, "Pendulum-v1", tmp_path, crashes=[170, 290])
+    assert_same_run(full, resumed)
+    assert_same_log_tail(full.logger.history, logged[-1])
+
+
+@pytest.mark.parametrize("case", ["meso", "sac"])
+def test_killed_and_resumed_equals_uninterrupted_hopper(case, tmp_path):
+    full = uninterrupted(case, "Hopper-v5", tmp_path)
+    resumed, logged = interrupted(case, "Hopper-v5", tmp_path, crashes=[120, 260, 330])
+    assert_same_run(full, resumed)
+    assert_same_log_tail(full.logger.history, logged[-1])
+
+
+def test_ornstein_uhlenbeck_noise_continues_its_process(tmp_path):
+    noise = dict(action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), 0.3 * np.ones(1)))
+    full = uninterrupted("td3", "Pendulum-v1", tmp_path, **noise)
+    noise = dict(action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), 0.3 * np.ones(1)))
+    resumed, _ = interrupted("td3", "Pendulum-v1", tmp_path, crashes=[230], **noise)
+    assert_same_run(full, resumed)
+
+
+def test_resume_continues_to_the_original_budget(tmp_path):
+    full = uninterrupted("meso", "Pendulum-v1", tmp_path)
+    model = new_model("meso", "Pendulum-v1")
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
+    resumed = resume(tmp_path / "run", MeSO, new_env("Pendulum-v1"), FREQ)
+    assert resumed.num_timesteps == TOTAL
+    assert_same_run(full, resumed)
+    # One complete checkpoint is kept: the latest
+    assert [path.name for path in checkpoint_dirs(tmp_path / "run")] == ["checkpoint_400"]
+
+
+def test_the_buffer_is_saved_in_chunks_of_new_rows(tmp_path):
+    model = new_model("meso", "Pendulum-v1")
+    model.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
+    chunks = sorted((tmp_path / "run" / "replay_buffer").iterdir())
+    rows = [int(np.load(chunk)["rows"].size) for chunk in chunks]
+    # The first checkpoint (step 0) holds no rows; each later one the 100 new rows and the row at ``pos``
+    assert rows == [0, 101, 101, 101, 101]
+
+
+def damage(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("target", ["model.zip", "state.pkl", "manifest.json", "chunk"])
+def test_a_damaged_checkpoint_is_refused(tmp_path, target):
+    model = new_model("meso", "Pendulum-v1")
+    model.learn(200, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
+    checkpoint = checkpoint_dirs(tmp_path / "run")[-1]
+    path = sorted((tmp_path / "run" / "replay_buffer").iterdir())[-1] if target == "chunk" else checkpoint / target
+    damage(path)
+    with pytest.raises(CheckpointError, match=r"damaged|no readable manifest"):
+        load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"))
+
+
+def test_a_checkpoint_of_another_run_is_refused(tmp_path):
+    model = new_model("meso", "Pendulum-v1")
+    model.learn(150, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
+    with pytest.raises(CheckpointError, match="of MeSO, not of SAC"):
+        load_checkpoint(tmp_path / "run", SAC, new_env("Pendulum-v1"))
+    with pytest.raises(CheckpointError, match="a run on"):
+        load_checkpoint(tmp_path / "run", MeSO, new_env("MountainCarContinuous-v0"))
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "nothing", MeSO, new_env("Pendulum-v1"))
