@@ -1,6 +1,10 @@
 """Exact checkpoints: a run stopped and resumed ends with the numbers of the same run uninterrupted."""
 
 import copy
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -181,3 +185,25 @@ def test_a_checkpoint_of_another_run_is_refused(tmp_path):
         load_checkpoint(tmp_path / "run", MeSO, new_env("MountainCarContinuous-v0"))
     with pytest.raises(CheckpointError, match="no checkpoint"):
         load_checkpoint(tmp_path / "nothing", MeSO, new_env("Pendulum-v1"))
+
+
+def run_script(*args: str) -> int:
+    script = Path(__file__).with_name("checkpoint_run.py")
+    return subprocess.run([sys.executable, str(script), *args], capture_output=True, timeout=300).returncode
+
+
+def test_sigkilled_three_times_once_while_checkpointing_equals_uninterrupted(tmp_path):
+    assert run_script(str(tmp_path / "full"), str(tmp_path / "full.pt")) == 0
+    save_path, out = str(tmp_path / "killed"), str(tmp_path / "killed.pt")
+    # Killed at step 150; while writing its second checkpoint after resuming (step 240); at step 333
+    assert run_script(save_path, out, "--kill-at-step", "150") == -signal.SIGKILL
+    assert run_script(save_path, out, "--kill-in-save", "3") == -signal.SIGKILL
+    assert list(Path(save_path).glob("*.staging")), "the kill left a staging folder, which must not be used"
+    assert run_script(save_path, out, "--kill-at-step", "333") == -signal.SIGKILL
+    assert run_script(save_path, out) == 0
+    full, killed = th.load(tmp_path / "full.pt", weights_only=False), th.load(out, weights_only=False)
+    for name in full:
+        for leaf_a, leaf_b in zip(
+            th.utils._pytree.tree_leaves(full[name]), th.utils._pytree.tree_leaves(killed[name]), strict=True
+        ):
+            assert th.equal(leaf_a, leaf_b) if isinstance(leaf_a, th.Tensor) else leaf_a == leaf_b, name
