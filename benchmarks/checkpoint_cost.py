@@ -1,0 +1,65 @@
+"""
+What exact checkpoints cost: ``learn`` with and without :class:`~sb3_meso.checkpoint.ExactCheckpointCallback`, in one
+process, and the size of a checkpoint and the time to resume from it.
+
+    python benchmarks/checkpoint_cost.py                          # HalfCheetah-v5, 6000 steps, every 2000 steps
+    python benchmarks/checkpoint_cost.py --steps 20000 --checkpoint-freq 10000
+
+Both runs are the same seed and settings (``learning_starts`` 1000, MeSO's defaults otherwise, eager step unless
+``--compiled``), so they do the same work but for the checkpoints; the overhead is the difference of their wall
+times over the run without checkpoints.
+"""
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_meso import MeSO
+from sb3_meso.checkpoint import ExactCheckpointCallback, checkpoint_dirs, load_checkpoint
+
+
+def folder_bytes(path: Path) -> int:
+    return sum(file.stat().st_size for file in path.rglob("*") if file.is_file())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="HalfCheetah-v5")
+    parser.add_argument("--steps", type=int, default=6000)
+    parser.add_argument("--checkpoint-freq", type=int, default=2000)
+    parser.add_argument("--compiled", action="store_true", help="the compiled step (default: eager)")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    kwargs = dict(learning_starts=1000, seed=0, compile_update=args.compiled)
+    root = Path(tempfile.mkdtemp(prefix="sb3_meso_checkpoint_cost_"))
+    try:
+        times = {}
+        for name in ("without", "with"):
+            model = MeSO("MlpPolicy", make_vec_env(args.env, n_envs=1, seed=0), **kwargs)
+            callback = ExactCheckpointCallback(root / "run", args.checkpoint_freq) if name == "with" else None
+            start = time.perf_counter()
+            model.learn(args.steps, callback=callback)
+            times[name] = time.perf_counter() - start
+        start = time.perf_counter()
+        load_checkpoint(root / "run", MeSO, make_vec_env(args.env, n_envs=1, seed=0))
+        resume_s = time.perf_counter() - start
+        checkpoint = checkpoint_dirs(root / "run")[-1]
+        print(f"{args.env}, {args.steps} steps, a checkpoint every {args.checkpoint_freq} steps, torch {th.__version__}")
+        print(f"learn without checkpoints: {times['without']:.1f} s; with: {times['with']:.1f} s")
+        print(f"overhead: {100 * (times['with'] - times['without']) / times['without']:+.2f}% of the run's wall time")
+        print(
+            f"on disk: {folder_bytes(root / 'run') / 2**20:.1f} MiB in all "
+            f"(model and state {folder_bytes(checkpoint) / 2**20:.1f} MiB, replay buffer chunks "
+            f"{folder_bytes(root / 'run' / 'replay_buffer') / 2**20:.1f} MiB); resume (load and restore): {resume_s:.2f} s"
+        )
+    finally:
+        shutil.rmtree(root)
+
+
+if __name__ == "__main__":
+    main()
