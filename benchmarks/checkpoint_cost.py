@@ -6,8 +6,8 @@ process, and the size of a checkpoint and the time to resume from it.
     python benchmarks/checkpoint_cost.py --steps 20000 --checkpoint-freq 10000
 
 Both runs are the same seed and settings (``learning_starts`` 1000, MeSO's defaults otherwise, eager step unless
-``--compiled``), so they do the same work but for the checkpoints; the overhead is the difference of their wall
-times over the run without checkpoints.
+``--compiled``), so they do the same work but for the checkpoints. Two figures: the difference of their wall times
+(noisy on a shared machine), and the time spent inside the checkpoint writes over the run's wall time (steady).
 """
 
 import argparse
@@ -27,6 +27,19 @@ def folder_bytes(path: Path) -> int:
     return sum(file.stat().st_size for file in path.rglob("*") if file.is_file())
 
 
+def timed(function, durations: list[float]):
+    """``function``, appending the seconds each call takes to ``durations``."""
+
+    def timed_function(*args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            durations.append(time.perf_counter() - start)
+
+    return timed_function
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="HalfCheetah-v5")
@@ -39,9 +52,12 @@ def main() -> None:
     root = Path(tempfile.mkdtemp(prefix="sb3_meso_checkpoint_cost_"))
     try:
         times = {}
+        save_times: list[float] = []
         for name in ("without", "with"):
             model = MeSO("MlpPolicy", make_vec_env(args.env, n_envs=1, seed=0), **kwargs)
             callback = ExactCheckpointCallback(root / "run", args.checkpoint_freq) if name == "with" else None
+            if callback is not None:
+                callback.save = timed(callback.save, save_times)
             start = time.perf_counter()
             model.learn(args.steps, callback=callback)
             times[name] = time.perf_counter() - start
@@ -51,7 +67,11 @@ def main() -> None:
         checkpoint = checkpoint_dirs(root / "run")[-1]
         print(f"{args.env}, {args.steps} steps, a checkpoint every {args.checkpoint_freq} steps, torch {th.__version__}")
         print(f"learn without checkpoints: {times['without']:.1f} s; with: {times['with']:.1f} s")
-        print(f"overhead: {100 * (times['with'] - times['without']) / times['without']:+.2f}% of the run's wall time")
+        print(
+            f"overhead: {100 * (times['with'] - times['without']) / times['without']:+.2f}% of the run's wall time "
+            f"(difference of the two runs); the {len(save_times)} checkpoints themselves took {sum(save_times):.2f} s, "
+            f"{100 * sum(save_times) / times['with']:.2f}% of the run with them (max {max(save_times):.3f} s each)"
+        )
         print(
             f"on disk: {folder_bytes(root / 'run') / 2**20:.1f} MiB in all "
             f"(model and state {folder_bytes(checkpoint) / 2**20:.1f} MiB, replay buffer chunks "
