@@ -214,6 +214,8 @@ class PaperMetricsCallback(BaseCallback):
         self._next_eval = 0
         self._start_time = 0.0
         self._last_eval_timestep: int | None = None
+        # Set by restore_checkpoint_state, applied when training starts
+        self._restored_state: dict[str, Any] | None = None
 
     # --- SB3 hooks -------------------------------------------------------------------------------------------
     def _init_callback(self) -> None:
@@ -223,6 +225,9 @@ class PaperMetricsCallback(BaseCallback):
                 csv.writer(f).writerow(EVALUATION_FIELDS)
 
     def _on_training_start(self) -> None:
+        if self._restored_state is not None:
+            self._restore()
+            return
         self._start_time = time.perf_counter()
         self._next_eval = self.num_timesteps + self.eval_freq if self.eval_freq > 0 else math.inf
         if self.eval_at_start:
@@ -351,16 +356,61 @@ class PaperMetricsCallback(BaseCallback):
         return record
 
     def _write(self, record: dict[str, float]) -> None:
-        assert self.results_dir is not None and self.last_action_diffs is not None
+        self._write_evaluation_row(record)
+        self._write_action_diffs(int(record["timesteps"]))
+
+    def _write_evaluation_row(self, record: dict[str, float]) -> None:
+        assert self.results_dir is not None
         with open(self.results_dir / EVALUATIONS_FILE, "a", newline="") as f:
             csv.writer(f).writerow(
                 [record[k] if k in ("timesteps", "n_episodes") else _fmt(record[k]) for k in EVALUATION_FIELDS]
             )
+
+    def _write_action_diffs(self, timesteps: int) -> None:
+        assert self.results_dir is not None and self.last_action_diffs is not None
         diffs = self.last_action_diffs
         tmp = self.results_dir / (ACTION_DIFFS_FILE + ".tmp")
         with open(tmp, "w", newline="") as f:
             writer = csv.writer(f)
             writer.writerow(["timesteps", "step", *[f"d_{i}" for i in range(diffs.shape[1])]])
             for step, row in enumerate(diffs, start=1):
-                writer.writerow([self.num_timesteps, step, *[repr(float(v)) for v in row]])
+                writer.writerow([timesteps, step, *[repr(float(v)) for v in row]])
         os.replace(tmp, self.results_dir / ACTION_DIFFS_FILE)
+
+    # --- exact checkpoints (sb3_meso.checkpoint) -----------------------------------------------------------
+    def checkpoint_state(self) -> dict[str, Any]:
+        """What an exact checkpoint keeps of this callback: the evaluations so far, the next one, the eval env."""
+        from sb3_meso.checkpoint import envs_state
+
+        return {
+            "records": [dict(record) for record in self.records],
+            "last_action_diffs": self.last_action_diffs,
+            "next_eval": self._next_eval,
+            "last_eval_timestep": self._last_eval_timestep,
+            "elapsed_s": time.perf_counter() - self._start_time,
+            "eval_env": envs_state(self.eval_env),
+        }
+
+    def restore_checkpoint_state(self, state: dict[str, Any]) -> None:
+        """Continue from ``state`` (:meth:`checkpoint_state` of the run's callback) when training resumes."""
+        self._restored_state = state
+
+    def _restore(self) -> None:
+        """At the resumed run's start: the evaluations so far (files rewritten from them), the schedule, the eval env."""
+        from sb3_meso.checkpoint import set_envs_state
+
+        state = self._restored_state
+        self._restored_state = None
+        self.records = [dict(record) for record in state["records"]]
+        self.last_action_diffs = state["last_action_diffs"]
+        self._next_eval = state["next_eval"]
+        self._last_eval_timestep = state["last_eval_timestep"]
+        self._start_time = time.perf_counter() - state["elapsed_s"]
+        set_envs_state(self.eval_env, state["eval_env"])
+        if self.results_dir is not None:
+            # The files as they were at the checkpoint (``_init_callback`` has just written the header): rows that
+            # the stopped run wrote after it are dropped, and the resumed run writes them again
+            for record in self.records:
+                self._write_evaluation_row(record)
+            if self.last_action_diffs is not None and self._last_eval_timestep is not None:
+                self._write_action_diffs(self._last_eval_timestep)

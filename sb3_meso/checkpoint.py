@@ -33,6 +33,7 @@ import os
 import pickle
 import random
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -203,7 +204,8 @@ def _set_layer_state(layer: Any, saved: dict[str, Any]) -> None:
         vars(layer)[name]._np_random = generator
 
 
-def _envs_state(env: VecEnv) -> dict[str, Any]:
+def envs_state(env: VecEnv) -> dict[str, Any]:
+    """The state of a ``DummyVecEnv`` (and its VecEnv wrappers) and of each env in it, wrapper by wrapper."""
     layers = _vec_layers(env)
     if not isinstance(layers[-1], DummyVecEnv):
         raise CheckpointError(
@@ -215,7 +217,8 @@ def _envs_state(env: VecEnv) -> dict[str, Any]:
     }
 
 
-def _set_envs_state(env: VecEnv, saved: dict[str, Any]) -> None:
+def set_envs_state(env: VecEnv, saved: dict[str, Any]) -> None:
+    """Put ``env``, built as the saved one, into the state :func:`envs_state` saved."""
     layers = _vec_layers(env)
     if len(layers) != len(saved["vec_layers"]) or len(getattr(layers[-1], "envs", [])) != len(saved["envs"]):
         raise CheckpointError("the env to resume is not built as the checkpointed one (other wrappers or number of envs)")
@@ -309,11 +312,21 @@ class ExactCheckpointCallback(BaseCallback):
 
     :param save_path: the folder of the checkpoints (one complete checkpoint is kept, plus the replay buffer's chunks)
     :param checkpoint_freq: environment steps between checkpoints
+    :param callbacks_with_state: the run's other callbacks whose state is part of the run (they have
+        ``checkpoint_state()`` and ``restore_checkpoint_state(state)``, as
+        :class:`~sb3_meso.callbacks.PaperMetricsCallback`), saved with each checkpoint
     :param verbose: 1 to print a line per checkpoint
     """
 
-    def __init__(self, save_path: str | os.PathLike, checkpoint_freq: int, verbose: int = 0):
+    def __init__(
+        self,
+        save_path: str | os.PathLike,
+        checkpoint_freq: int,
+        callbacks_with_state: Sequence[BaseCallback] = (),
+        verbose: int = 0,
+    ):
         super().__init__(verbose)
+        self.callbacks_with_state = list(callbacks_with_state)
         if isinstance(checkpoint_freq, bool) or not isinstance(checkpoint_freq, int) or checkpoint_freq < 1:
             raise ValueError(f"`checkpoint_freq` must be an int >= 1, got {checkpoint_freq!r}")
         self.save_path = Path(save_path)
@@ -372,8 +385,9 @@ class ExactCheckpointCallback(BaseCallback):
         logger = model.logger
         state = {
             "rng": _rng_states(),
-            "envs": _envs_state(model.get_env()),
+            "envs": envs_state(model.get_env()),
             "action_noise": model.action_noise,
+            "callbacks": [callback.checkpoint_state() for callback in self.callbacks_with_state],
             "logger": {
                 "values": dict(logger.name_to_value),
                 "counts": dict(logger.name_to_count),
@@ -434,6 +448,7 @@ def load_checkpoint(
     algorithm_class: type[BaseAlgorithm],
     env: VecEnv,
     allow_version_change: bool = False,
+    callbacks_with_state: Sequence[BaseCallback] = (),
     **load_kwargs: Any,
 ) -> tuple[BaseAlgorithm, ExactCheckpointCallback]:
     """
@@ -446,6 +461,8 @@ def load_checkpoint(
     :param env: a fresh VecEnv built as the run's
     :param allow_version_change: resume although a library version differs from the checkpoint's (the numbers
         may then differ from an uninterrupted run)
+    :param callbacks_with_state: fresh instances of the callbacks the run checkpointed the state of, in the same
+        order (see :class:`ExactCheckpointCallback`); they continue from it
     :param load_kwargs: passed to ``algorithm_class.load``
     :return: the model, and the checkpoint callback to pass to ``learn`` (it continues the same checkpoint chain)
     :raise CheckpointError: no usable checkpoint, or one of another run or version
@@ -475,7 +492,13 @@ def load_checkpoint(
     with open(checkpoint / STATE_FILE, "rb") as file:
         state = pickle.load(file)
 
-    callback = ExactCheckpointCallback(save_path, 1)
+    if len(callbacks_with_state) != len(state["callbacks"]):
+        raise CheckpointError(
+            f"{checkpoint} holds the state of {len(state['callbacks'])} callback(s), {len(callbacks_with_state)} given"
+        )
+    for stateful, callback_state in zip(callbacks_with_state, state["callbacks"], strict=True):
+        stateful.restore_checkpoint_state(callback_state)
+    callback = ExactCheckpointCallback(save_path, 1, callbacks_with_state)
     buffer_meta = manifest["replay_buffer"]
     buffer = getattr(model, "replay_buffer", None)
     if buffer is not None:
@@ -487,7 +510,7 @@ def load_checkpoint(
         callback._saved_pos = buffer.pos
     callback._saved_timesteps = manifest["num_timesteps"]
     callback._pending_restore = {"logger": state["logger"], "action_noise": state["action_noise"]}
-    _set_envs_state(model.get_env(), state["envs"])
+    set_envs_state(model.get_env(), state["envs"])
     # Last: nothing after this may draw a random number before learn() continues
     _set_rng_states(state["rng"])
     return model, callback
@@ -508,12 +531,15 @@ def resume(
     the same numbers as the run would have given uninterrupted (see :func:`load_checkpoint` for the arguments).
 
     :param checkpoint_freq: environment steps between the checkpoints written from here on
-    :param callback: the run's other callbacks (as passed to the first ``learn``)
+    :param callback: the run's other callbacks, built as for the first ``learn``; those with
+        ``restore_checkpoint_state`` continue from their checkpointed state, in order
     :param learn_kwargs: other arguments of ``learn`` (``log_interval``, ``tb_log_name``, ...)
     :return: the trained model
     """
-    model, checkpoints = load_checkpoint(save_path, algorithm_class, env, allow_version_change, **load_kwargs)
+    others = callback if isinstance(callback, list) else [] if callback is None else [callback]
+    stateful = [other for other in others if hasattr(other, "restore_checkpoint_state")]
+    model, checkpoints = load_checkpoint(save_path, algorithm_class, env, allow_version_change, stateful, **load_kwargs)
     checkpoints.checkpoint_freq = checkpoint_freq
-    callbacks = [checkpoints] + (callback if isinstance(callback, list) else [] if callback is None else [callback])
+    callbacks = [checkpoints, *others]
     remaining = model._total_timesteps - model.num_timesteps
     return model.learn(remaining, callback=callbacks, reset_num_timesteps=False, **(learn_kwargs or {}))

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch as th
 from conftest import RecordingLogger
@@ -17,6 +18,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
 from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
+from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE, PaperMetricsCallback
 from sb3_meso.checkpoint import CheckpointError, ExactCheckpointCallback, checkpoint_dirs, load_checkpoint, resume
 
 OFF_POLICY = dict(learning_starts=50, batch_size=32, policy_kwargs=dict(net_arch=[16, 16]), seed=0)
@@ -207,3 +209,35 @@ def test_sigkilled_three_times_once_while_checkpointing_equals_uninterrupted(tmp
             th.utils._pytree.tree_leaves(full[name]), th.utils._pytree.tree_leaves(killed[name]), strict=True
         ):
             assert th.equal(leaf_a, leaf_b) if isinstance(leaf_a, th.Tensor) else leaf_a == leaf_b, name
+
+
+def paper_metrics(results_dir) -> PaperMetricsCallback:
+    return PaperMetricsCallback(
+        make_vec_env("Pendulum-v1", n_envs=1, seed=1), eval_freq=90, n_eval_episodes=1, results_dir=results_dir
+    )
+
+
+def without_wall_time(path) -> pd.DataFrame:
+    return pd.read_csv(path).drop(columns="wall_time_s")
+
+
+def test_the_paper_measures_continue_as_uninterrupted(tmp_path):
+    metrics = paper_metrics(tmp_path / "full")
+    full = new_model("meso", "Pendulum-v1")
+    full.learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "u", FREQ, [metrics]), metrics])
+    save_path, out = tmp_path / "killed", tmp_path / "resumed"
+    metrics = paper_metrics(out)
+    model = new_model("meso", "Pendulum-v1")
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(TOTAL, callback=[ExactCheckpointCallback(save_path, FREQ, [metrics]), metrics, Crash(290)])
+    killed_rows = pd.read_csv(out / EVALUATIONS_FILE)
+    # The killed run wrote an evaluation (step 270) after its last checkpoint (step 200): the resumed run drops it
+    assert killed_rows["timesteps"].tolist() == [0, 90, 180, 270]
+    resumed = resume(save_path, MeSO, new_env("Pendulum-v1"), FREQ, callback=[paper_metrics(out)])
+    assert_same_run(full, resumed)
+    expected = without_wall_time(tmp_path / "full" / EVALUATIONS_FILE)
+    pd.testing.assert_frame_equal(without_wall_time(out / EVALUATIONS_FILE), expected)
+    assert (out / ACTION_DIFFS_FILE).read_bytes() == (tmp_path / "full" / ACTION_DIFFS_FILE).read_bytes()
+    # The rows from before the checkpoint are the killed run's, wall times included
+    kept = pd.read_csv(out / EVALUATIONS_FILE)[:3]
+    pd.testing.assert_frame_equal(kept, killed_rows[:3])
