@@ -110,13 +110,17 @@ def test_rerun_does_nothing_and_deleted_run_is_redone(tmp_path_factory, tmp_path
         pd.testing.assert_frame_equal(new, old)
 
 
-def test_other_settings_are_refused(tmp_path_factory):
+def test_other_settings_are_refused(tmp_path_factory, capsys):
     results = tiny_grid(tmp_path_factory)["dir"]
     before = _mtimes(results)
     args = [a if a != str(N_TIMESTEPS) else "400" for a in TINY_ARGS]
-    with pytest.raises(SystemExit, match="other settings") as exc_info:
+    with pytest.raises(SystemExit) as exc_info:
         compare.main([*args, "--results-dir", str(results)])
-    assert "'n_timesteps': (300, 400)" in str(exc_info.value)
+    # a usage error, not a failed run
+    assert exc_info.value.code == 2
+    out = capsys.readouterr().out
+    assert "nothing was run" in out and "other settings" in out
+    assert "n_timesteps (recorded 300, asked 400)" in out and "--variant NAME=ALGO:KEY=VALUE" in out
     assert _mtimes(results) == before
 
 

@@ -71,7 +71,9 @@ def test_report_on_tiny_grid(tmp_path_factory, tmp_path):
 def _write_run(root: Path, env: str, algo: str, seed: int, returns, smoothness, ctrl, wall, status="ok"):
     run = root / env / algo / f"seed_{seed}"
     run.mkdir(parents=True)
-    info = {"algo": algo, "env_id": env, "seed": seed, "status": status, "wall_time_s": wall}
+    # The budget: the last evaluation's step (a finished run records it; without it a run cannot be verified)
+    n_timesteps = 100 * max(len(returns) - 1, 1)
+    info = {"algo": algo, "env_id": env, "seed": seed, "status": status, "wall_time_s": wall, "n_timesteps": n_timesteps}
     if status != "ok":
         info["error"] = "RuntimeError: boom"
     (run / "run.json").write_text(json.dumps(info))

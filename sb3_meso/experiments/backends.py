@@ -2,31 +2,45 @@
 Running a grid (:func:`run_grid`): the finished runs skipped, the others on a backend, the progress shown.
 
 - local: one spawned process per run on this machine, at most ``n_workers`` at a time; a
-  process that dies is its run's failure alone, and SIGINT or SIGTERM stop the runs in flight;
-- dask: each run on a worker of a ``distributed`` cluster, its files sent back and committed here.
+  process that dies is its run's failure alone;
+- dask: each run on a worker of a ``distributed`` cluster, its files sent back and committed here; a run whose
+  worker dies fails, dask's rerun of it is stopped.
 
-Either way, the results folder goes through :mod:`sb3_meso.experiments.store`, under its lock.
+Either way, the results folder goes through :mod:`sb3_meso.experiments.store`, under its lock; SIGINT or SIGTERM
+stop the runs in flight, and a results folder that can no longer be written (a full disk) fails the run that found
+it and stops the others.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import json
+import functools
 import os
 import signal
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from multiprocessing import get_context
-from multiprocessing.connection import wait
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from sb3_meso.experiments.grid import GridError, estimated_cost
-from sb3_meso.experiments.runner import SPEC_KEYS, RunSpec, base_info, run_in_process, run_remote
-from sb3_meso.experiments.store import LOG_FILE, RUN_FILE, ResultsStore
+from sb3_meso.experiments.grid import GridError, duplicate_runs, estimated_cost
+from sb3_meso.experiments.runner import (
+    COMMITTED,
+    RunSpec,
+    base_info,
+    expected_info,
+    remove_stale_run_folders,
+    run_in_process,
+    run_remote,
+)
+from sb3_meso.experiments.store import LOG_FILE, ResultsStore, StoredRun
 
 
 class BackendUnavailable(ImportError):
@@ -42,12 +56,14 @@ class GridSummary:
     :param completed: runs that finished now
     :param failed: runs that raised, with their error message
     :param wall_time_s: wall time of the invocation
+    :param stopped: why the grid stopped before its end (the results folder could no longer be written), if it did
     """
 
     skipped: list[RunSpec] = dataclasses.field(default_factory=list)
     completed: list[RunSpec] = dataclasses.field(default_factory=list)
     failed: list[tuple[RunSpec, str]] = dataclasses.field(default_factory=list)
     wall_time_s: float = 0.0
+    stopped: str | None = None
 
 
 def available_cores() -> int:
@@ -97,9 +113,11 @@ class _Reporter:
         self.cost_done += estimated_cost(spec)
         self.cost_left -= estimated_cost(spec)
         left = elapsed / self.cost_done * max(self.cost_left, 0.0)
-        status = "[green]ok[/green]" if info.get("status") == "ok" else f"[red]FAILED[/red] {info.get('error', '')}"
+        # escape: an error's text ("[Errno 28] ...", a path "[/...") is not markup
+        error = escape(str(info.get("error", "")))
+        status = "[green]ok[/green]" if info.get("status") == "ok" else f"[red]FAILED[/red] {error}"
         self.console.print(
-            f"[{self.done}/{self.total}] {spec.name}: {status} ({info.get('wall_time_s', 0.0):.0f}s); "
+            f"[{self.done}/{self.total}] {escape(spec.name)}: {status} ({info.get('wall_time_s', 0.0):.0f}s); "
             f"elapsed {elapsed / 60:.1f} min, about {left / 60:.1f} min left",
             highlight=False,
         )
@@ -113,33 +131,66 @@ def _record(summary: GridSummary, reporter: _Reporter, spec: RunSpec, info: dict
     reporter.finished(spec, info)
 
 
+def _finish(summary: GridSummary, reporter: _Reporter, spec: RunSpec, outcome: Callable[[], dict[str, Any]]) -> bool:
+    """
+    Record what became of a run (``outcome`` commits it, or its failure). Where the results folder cannot be written
+    (a full disk, a folder made read-only), the run counts as failed with the reason and the grid is to stop: the
+    runs after it would meet the same folder.
+
+    :return: whether the grid may go on
+    """
+    try:
+        info = outcome()
+    except OSError as error:
+        _record(summary, reporter, spec, {"status": "error", "error": f"its results could not be written: {error}"})
+        summary.stopped = f"the results folder cannot be written ({error})"
+        return False
+    _record(summary, reporter, spec, info)
+    return True
+
+
 def _describe_exit(exitcode: int | None) -> str:
     if exitcode is not None and exitcode < 0:
         name = signal.Signals(-exitcode).name
-        cause = " (the out-of-memory killer sends it)" if name == "SIGKILL" else ""
+        cause = " (by the out-of-memory killer, say, or by hand)" if name == "SIGKILL" else ""
         return f"killed by {name}{cause}"
-    return f"exited with code {exitcode} before committing its results"
+    return f"exited with code {exitcode}"
 
 
-def _outcome(store: ResultsStore, spec: RunSpec, exitcode: int | None, started: float) -> dict[str, Any]:
+def _outcome(store: ResultsStore, spec: RunSpec, exitcode: int | None, report: str | None) -> dict[str, Any]:
     """
-    What became of a run whose process has ended: the ``run.json`` it committed (even if it died just after), or a
-    failure record of its death, committed with whatever log it left.
+    What became of a run whose process has ended: the ``run.json`` it committed, if it said so (``report`` is
+    ``COMMITTED``), exited with 0 and its files verify; otherwise a failure record (committed with whatever log it
+    left) that says why, replacing anything of the run's: a run whose process dies is never counted as finished.
+
+    :param report: what the process sent before it ended (see :func:`~sb3_meso.experiments.runner.run_in_process`),
+        ``None`` if nothing
     """
+    if report == COMMITTED and exitcode == 0:
+        stored = store.read(*spec.key)
+        if stored is not None and stored.info is not None and not stored.problems:
+            return stored.info
+        error = f"its committed files do not verify: {'; '.join(stored.problems) if stored else 'they are gone'}"
+    elif report:
+        error = f"the run's process {report}"
+    else:
+        when = "after" if report == COMMITTED else "before"
+        error = f"the run's process {_describe_exit(exitcode)} {when} committing its results"
     staging = store.staging_dir(*spec.key)
-    stored = store.read(*spec.key)
-    committed = not staging.exists() and stored is not None and stored.info is not None
-    if committed and (stored.path / RUN_FILE).stat().st_mtime >= started:
-        return stored.info
-    error = f"the run's process {_describe_exit(exitcode)}"
     info = {**base_info(spec), "error": error, "exit_code": exitcode}
     if (staging / LOG_FILE).exists():
         info["log"] = LOG_FILE
     return store.record_failure(*spec.key, info)
 
 
-def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt(f"received {signal.Signals(signum).name}")
+def _received(connection: Connection) -> str | None:
+    """What a worker sent before it ended, or ``None`` if nothing whole (it died first, or while sending)."""
+    try:
+        return connection.recv() if connection.poll() else None
+    except (EOFError, OSError, ValueError):
+        return None
+    finally:
+        connection.close()
 
 
 def _run_processes(
@@ -147,32 +198,33 @@ def _run_processes(
 ) -> None:
     """
     One process per run, at most ``n_workers`` at a time. A process that dies is its run's failure alone; on
-    SIGINT or SIGTERM the runs in flight are stopped, leaving their ``.partial`` folders for a rerun to redo.
+    SIGINT or SIGTERM, or once the results folder cannot be written, the runs in flight are stopped, leaving their
+    ``.partial`` folders for a rerun to redo.
     """
     # spawn: fresh interpreters, no forked torch/OpenMP state
     context = get_context("spawn")
     pending = list(todo)
-    running: dict[Any, tuple[Any, RunSpec, float]] = {}
-    # SIGTERM stops the grid as Ctrl-C does (signal handlers can only be set from the main thread)
-    in_main_thread = threading.current_thread() is threading.main_thread()
-    previous_handler = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt) if in_main_thread else None
+    running: dict[Any, tuple[Any, RunSpec, Connection]] = {}
     try:
         while pending or running:
             while pending and len(running) < n_workers:
                 spec = pending.pop(0)
+                receiver, sender = context.Pipe(duplex=False)
                 process = context.Process(
-                    target=run_in_process, args=(spec, str(store.root), os.getpid()), name=f"sb3-meso {spec.name}"
+                    target=run_in_process,
+                    args=(spec, str(store.root), os.getpid(), sender),
+                    name=f"sb3-meso {spec.name}",
                 )
-                started = time.time()
                 process.start()
-                running[process.sentinel] = (process, spec, started)
+                sender.close()  # the worker's end: if it dies, the parent reads the end of the pipe
+                running[process.sentinel] = (process, spec, receiver)
             for sentinel in wait(list(running)):
-                process, spec, started = running.pop(sentinel)
+                process, spec, receiver = running.pop(sentinel)
                 process.join()
-                _record(summary, reporter, spec, _outcome(store, spec, process.exitcode, started))
+                report = _received(receiver)
+                if not _finish(summary, reporter, spec, functools.partial(_outcome, store, spec, process.exitcode, report)):
+                    return
     finally:
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, previous_handler)
         for process, _, _ in running.values():
             process.terminate()
         for process, _, _ in running.values():
@@ -182,14 +234,59 @@ def _run_processes(
                 process.join()
 
 
-def _settings_mismatch(store: ResultsStore, spec: RunSpec) -> dict[str, tuple[Any, Any]]:
-    """Settings of a finished run that differ from ``spec`` (a grid must not mix budgets or hyperparameters)."""
-    stored = store.read(*spec.key)
-    recorded = (stored.info or {}).get("spec") if stored is not None and stored.ok else None
-    if recorded is None:
-        return {}
-    asked = json.loads(json.dumps({key: getattr(spec, key) for key in SPEC_KEYS}))
-    return {key: (recorded.get(key), asked[key]) for key in SPEC_KEYS if recorded.get(key) != asked[key]}
+def _differences(recorded: dict[str, str], asked: dict[str, str]) -> str:
+    """``key (recorded R, asked A)`` for each setting whose values (JSON text) differ, or that one side lacks."""
+    keys = sorted(set(recorded) | set(asked))
+    return ", ".join(
+        f"{key} (recorded {recorded.get(key, 'nothing')}, asked {asked.get(key, 'nothing')})"
+        for key in keys
+        if recorded.get(key) != asked.get(key)
+    )
+
+
+def _cell_conflicts(store: ResultsStore, specs: Sequence[RunSpec]) -> list[str]:
+    """
+    Why runs of the grid would join a cell (env x algorithm or variant) of another configuration: the finished runs
+    of the folder in that cell, whatever their seed, were recorded with other settings, hyperparameters (from the
+    overrides or an edited hyperparameter file) or package versions than the grid asks for; or the grid itself asks
+    for two configurations in one cell. Settings are what the report compares before it pools runs
+    (:attr:`~sb3_meso.experiments.store.StoredRun.settings`), so that what compare accepts in a cell, the report
+    pools.
+
+    :return: one message per cell (empty when every cell holds one configuration)
+    """
+    asked: dict[Path, tuple[str, dict[str, str]]] = {}
+    conflicts: dict[tuple[str, str], list[str]] = {}
+    for spec in specs:
+        cell_dir = store.run_dir(*spec.key).parent
+        wanted = StoredRun(store.run_dir(*spec.key), expected_info(spec)).settings
+        if cell_dir not in asked:
+            asked[cell_dir] = (f"{spec.label}/{spec.env_id}", wanted)
+        elif differences := _differences(asked[cell_dir][1], wanted):
+            conflicts.setdefault((asked[cell_dir][0], differences), []).append(f"seed {spec.seed} of the grid")
+    for stored in store.runs():
+        if stored.ok and stored.info is not None and stored.path.parent in asked:
+            cell, wanted = asked[stored.path.parent]
+            if differences := _differences(stored.settings, wanted):
+                conflicts.setdefault((cell, differences), []).append(stored.path.name)
+    return [f"{cell} ({', '.join(runs)}): {differences}" for (cell, differences), runs in conflicts.items()]
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    """SIGTERM stops the grid as Ctrl-C does, with a ``KeyboardInterrupt`` naming it (from the main thread only)."""
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    if threading.current_thread() is not threading.main_thread():  # signal handlers can only be set from there
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_grid(
@@ -205,29 +302,38 @@ def run_grid(
 
     :param specs: the runs (see :func:`~sb3_meso.experiments.grid.build_grid`)
     :param results_dir: the results folder (created)
-    :param n_workers: parallel runs for the local backend (default: one per core)
+    :param n_workers: parallel runs (default: one per core)
     :param backend: ``"local"`` (a process per run on this machine) or ``"dask"`` (a ``distributed`` cluster)
     :param scheduler_address: address of the dask scheduler (``tcp://host:8786``); with ``backend="dask"`` and no
         address, a ``LocalCluster`` is started for the grid
     :param console: where progress goes (default: stdout)
     :return: what was skipped, completed and failed
     :raises ResultsFolderBusy: another process holds the results folder
-    :raises GridError: the results folder holds finished runs of the grid with other settings (nothing was run)
+    :raises ResultsFolderUnusable: the results folder cannot be written where the grid's runs go (nothing was run)
+    :raises GridError: two runs of the grid share a folder, or runs would join finished runs of their cell recorded
+        with other settings (nothing was run)
     :raises BackendUnavailable: ``backend="dask"`` without ``distributed`` installed
+    :raises KeyboardInterrupt: on SIGINT or SIGTERM (the runs in flight are stopped first)
     """
     if backend not in ("local", "dask"):
         raise ValueError(f"backend must be 'local' or 'dask', got {backend!r}")
+    if n_workers is not None and n_workers < 1:
+        raise GridError(f"--n-workers must be at least 1, got {n_workers}")
+    if duplicates := duplicate_runs(specs):
+        raise GridError("; ".join(duplicates))
     start = time.perf_counter()
     store = ResultsStore(results_dir)
     console = console or Console()
     summary = GridSummary()
     with store.lock():
-        mismatched = {spec.name: diff for spec in specs if (diff := _settings_mismatch(store, spec))}
-        if mismatched:
-            details = "; ".join(f"{name}: {diff}" for name, diff in sorted(mismatched.items()))
+        for spec in specs:
+            store.check_writable(*spec.key)
+        if conflicts := _cell_conflicts(store, specs):
             raise GridError(
-                f"{results_dir} holds finished runs with other settings ({{setting: (recorded, asked)}}): {details}. "
-                "Use another --results-dir, or delete those runs to redo them."
+                f"{results_dir} holds finished runs recorded with other settings than this grid's, in the same cell "
+                f"(env x algorithm or variant), which must hold one configuration: {'; '.join(conflicts)}. "
+                "Run another configuration under its own name (--variant NAME=ALGO:KEY=VALUE), use another "
+                "--results-dir, or delete those runs to redo them."
             )
         todo = []
         for spec in specs:
@@ -239,7 +345,7 @@ def run_grid(
                 console.print(f"redoing {spec.name}: {'; '.join(stored.problems)}", highlight=False)
             store.discard_staging(*spec.key)
             todo.append(spec)
-        with _Reporter(todo, len(summary.skipped), console) as reporter:
+        with _sigterm_interrupts(), _Reporter(todo, len(summary.skipped), console) as reporter:
             if todo and backend == "local":
                 _run_processes(todo, store, min(n_workers or available_cores(), len(todo)), summary, reporter)
             elif todo:
@@ -262,26 +368,33 @@ def _run_dask(
     except ImportError as e:  # pragma: no cover
         raise BackendUnavailable("--backend dask needs dask.distributed: pip install 'sb3-meso[dask]'") from e
 
+    def outcome(future: Any, spec: RunSpec) -> dict[str, Any]:
+        """Commit a finished task's run, or its failure (``OSError`` if neither can be written)."""
+        try:
+            info, files = future.result()
+            store.write_files(*spec.key, files)
+            return store.commit(*spec.key, info)
+        except Exception as error:  # the run's worker died (RunRetried), or its files could not be stored
+            return store.record_failure(*spec.key, {**base_info(spec), "error": f"{type(error).__name__}: {error}"})
+
     cluster = None
     if scheduler_address is None:
         cluster = LocalCluster(n_workers=n_workers or available_cores(), threads_per_worker=1, processes=True)
     try:
         with Client(scheduler_address or cluster) as client:
-            # pure=False: a rerun of the same spec must train again; retries=0: a crash is reported, not hidden
+            # pure=False: a rerun of the same spec must train again (the task itself refuses dask's reruns)
             futures = {
                 client.submit(run_remote, spec, key=f"sb3-meso-{spec.name}-{time.time_ns()}", pure=False): spec
                 for spec in todo
             }
             for future in dask_as_completed(list(futures)):
-                spec = futures[future]
-                try:
-                    info, files = future.result()
-                    store.write_files(*spec.key, files)
-                    info = store.commit(*spec.key, info)
-                except Exception as error:  # the worker died, or its files could not be stored
-                    failure = {**base_info(spec), "error": f"{type(error).__name__}: {error}"}
-                    info = store.record_failure(*spec.key, failure)
-                _record(summary, reporter, spec, info)
+                if not _finish(summary, reporter, futures[future], functools.partial(outcome, future, futures[future])):
+                    break
+            # a worker killed mid-run left its temporary folder; the workers of this cluster remove such folders
+            with contextlib.suppress(Exception):
+                client.run(remove_stale_run_folders)
     finally:
         if cluster is not None:
             cluster.close()
+            # our own workers are gone now, and so are the runs they were stopped in
+            remove_stale_run_folders()

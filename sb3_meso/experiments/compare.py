@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import NoReturn
 
 from rich.console import Console
+from rich.markup import escape
 
 from sb3_meso.experiments.backends import BackendUnavailable, available_cores, run_grid
 from sb3_meso.experiments.grid import (
@@ -34,6 +36,7 @@ from sb3_meso.experiments.grid import (
     EVALUATIONS_PER_SHORT_RUN,
     GridError,
     build_grid,
+    check_counts,
     eval_freq_per_env,
     parse_algo_seeds,
     parse_hyperparams,
@@ -41,7 +44,7 @@ from sb3_meso.experiments.grid import (
     parse_variants,
     validate_grid,
 )
-from sb3_meso.experiments.store import LOG_FILE, ResultsFolderBusy, ResultsStore
+from sb3_meso.experiments.store import LOG_FILE, ResultsFolderBusy, ResultsFolderUnusable, ResultsStore
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -104,25 +107,32 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _refuse(console: Console, errors: list[str]) -> NoReturn:
+    """Print what is wrong with the command (nothing was run) and exit with status 2."""
+    console.print("sb3-meso compare: nothing was run; fix these first:", highlight=False)
+    for error in errors:
+        console.print(f"  - {error}", highlight=False, markup=False, soft_wrap=True)
+    sys.exit(2)
+
+
 def main(argv: list[str] | None = None) -> None:
     """
     Entry point of ``sb3-meso compare`` / ``python -m sb3_meso.experiments.compare``; exits with status 1 if a run
-    failed, 2 if the arguments are wrong (before any run), 130 if interrupted.
+    failed (or the grid stopped because the results folder could no longer be written), 2 if the command cannot be
+    run as given (bad arguments, a results folder that is busy, unusable, or holds runs of its cells with other
+    settings: nothing was run), 130 if interrupted (SIGINT or SIGTERM).
 
     :param argv: command-line arguments (default: ``sys.argv[1:]``)
     """
     args = make_parser().parse_args(argv)
     # soft_wrap: lines are not cut at 80 columns when the output goes to a file (a grid's log)
     console = Console(soft_wrap=True)
-    errors: list[str] = []
+    errors: list[str] = check_counts(args.n_workers, args.n_threads, args.n_eval_episodes)
     hyperparams = parse_hyperparams(args.hyperparams, args.algos, errors)
     variants = parse_variants(args.variant, args.algos, errors)
     errors += validate_grid(args.algos, args.envs, hyperparams, variants)
     if errors:
-        console.print("sb3-meso compare: nothing was run; fix these first:", highlight=False)
-        for error in errors:
-            console.print(f"  - {error}", highlight=False, markup=False, soft_wrap=True)
-        sys.exit(2)
+        _refuse(console, errors)
     cores = available_cores()
     n_workers = args.n_workers or cores
     n_threads = args.n_threads or max(1, cores // n_workers)
@@ -143,8 +153,7 @@ def main(argv: list[str] | None = None) -> None:
             variants=variants,
         )
     except GridError as error:
-        # the message on stderr, exit status 1
-        sys.exit(str(error))
+        _refuse(console, [str(error)])
     console.print(
         f"{len(specs)} runs ({len(args.algos) + len(variants)} algos and variants x {len(args.envs)} envs x seeds), "
         f"backend {args.backend}, "
@@ -153,15 +162,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     try:
         summary = run_grid(specs, args.results_dir, n_workers, args.backend, args.scheduler_address, console)
-    except ResultsFolderBusy as error:
-        console.print(f"sb3-meso compare: {error}", highlight=False, markup=False, soft_wrap=True)
-        sys.exit(2)
-    except (GridError, BackendUnavailable) as error:
+    except (ResultsFolderBusy, ResultsFolderUnusable, GridError) as error:
+        _refuse(console, [str(error)])
+    except BackendUnavailable as error:
         sys.exit(str(error))
     except KeyboardInterrupt as interrupt:
         console.print(
-            f"sb3-meso compare: interrupted ({interrupt or 'SIGINT'}); finished runs are kept, the runs in flight are "
-            "left as .partial folders, which a rerun of the same command redoes",
+            f"sb3-meso compare: interrupted ({str(interrupt) or 'SIGINT'}); finished runs are kept, the runs in "
+            "flight were stopped (a local one leaves its .partial folder), and a rerun of the same command redoes them",
             highlight=False,
         )
         sys.exit(130)
@@ -173,8 +181,16 @@ def main(argv: list[str] | None = None) -> None:
     store = ResultsStore(args.results_dir)
     for spec, error in summary.failed:
         log = store.run_dir(*spec.key) / LOG_FILE
-        console.print(f"[red]FAILED[/red] {spec.name}: {error} (log: {log})")
-    if summary.failed:
+        # escape: an error's text ("[Errno 28] ...", a path "[/...") is not markup
+        console.print(f"[red]FAILED[/red] {escape(f'{spec.name}: {error} (log: {log})')}", highlight=False)
+    if summary.stopped:
+        console.print(
+            f"sb3-meso compare: stopped: {summary.stopped}; finished runs are kept, the runs in flight are left as "
+            ".partial folders, which a rerun of the same command redoes once the folder can be written",
+            highlight=False,
+            markup=False,
+        )
+    if summary.failed or summary.stopped:
         sys.exit(1)
 
 

@@ -8,6 +8,9 @@ A wrong argument raises :class:`GridError` (:func:`validate_grid` lists every pr
 from __future__ import annotations
 
 import inspect
+import math
+import re
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
@@ -22,6 +25,8 @@ DEFAULT_EVAL_FREQ = 10_000
 # Evaluations per run when --eval-freq is not given and its default exceeds a budget
 EVALUATIONS_PER_SHORT_RUN = 20
 ON_POLICY_ALGOS = frozenset({"ppo", "a2c", "trpo", "ars", "ppo_lstm"})
+# A variant's name is a folder of the results layout: one plain component, never "." or ".."
+VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 # Zoo hyperparameter-file keys that the zoo consumes itself (not constructor arguments)
 ZOO_KEYS = frozenset(
     {
@@ -46,24 +51,32 @@ class GridError(ValueError):
     """A grid argument that cannot be used, or a grid that a results folder refuses."""
 
 
-def parse_per_env(values: Sequence[str] | None, envs: Sequence[str], default: int, option: str) -> dict[str, int]:
+def parse_per_env(
+    values: Sequence[str] | None, envs: Sequence[str], default: int, option: str, minimum: int = 1
+) -> dict[str, int]:
     """
-    Parse ``N`` (every env) and ``ENV=N`` (one env) items.
+    Parse ``N`` (every env) and ``ENV=N`` (one env) items; ``N`` is a whole number (``1e4`` is accepted).
 
     :param values: the option's items
     :param envs: the grid's environments
     :param default: the value for envs not given
     :param option: the option's name, for error messages
+    :param minimum: the smallest value an item may give
     :return: ``{env: value}``
-    :raises GridError: an item is not ``N`` or ``ENV=N`` with ``ENV`` one of ``envs``
+    :raises GridError: an item is not ``N`` or ``ENV=N`` with ``ENV`` one of ``envs`` and ``N >= minimum``
     """
     result = dict.fromkeys(envs, default)
     for item in values or ():
         env, sep, number = item.rpartition("=")
         try:
-            value = int(float(number))
+            parsed = float(number)
         except ValueError:
-            raise GridError(f"{option}: {item!r} is not N or ENV=N") from None
+            parsed = math.nan
+        if not parsed.is_integer():  # "abc", "nan", "inf", "1.5": not a count of steps
+            raise GridError(f"{option}: {item!r} is not N or ENV=N with N a whole number")
+        value = int(parsed)
+        if value < minimum:
+            raise GridError(f"{option}: {item!r} must be at least {minimum}")
         if not sep:
             result = dict.fromkeys(envs, value)
         elif env not in result:
@@ -81,7 +94,8 @@ def parse_algo_seeds(values: Sequence[str] | None, algos: Sequence[str], seeds: 
     :param algos: the grid's algorithms
     :param seeds: the seeds of algorithms not given
     :return: ``{algo: seeds}``
-    :raises GridError: an item is not ``ALGO=S1,S2,...`` with ``ALGO`` one of ``algos`` and integer seeds
+    :raises GridError: an item is not ``ALGO=S1,S2,...`` with ``ALGO`` one of ``algos`` and integer seeds, or an
+        algorithm gets a seed twice or a negative one
     """
     result = {algo: list(seeds) for algo in algos}
     for item in values or ():
@@ -92,7 +106,27 @@ def parse_algo_seeds(values: Sequence[str] | None, algos: Sequence[str], seeds: 
             result[algo] = [int(s) for s in seed_list.split(",") if s]
         except ValueError:
             raise GridError(f"--algo-seeds: {item!r} has a seed that is not an integer") from None
+    for algo, algo_seeds in result.items():
+        # A seed given twice would put two runs in one folder; a negative one is refused by numpy's seeding
+        option = "--algo-seeds" if values and any(item.startswith(f"{algo}=") for item in values) else "--seeds"
+        if twice := sorted(seed for seed, count in Counter(algo_seeds).items() if count > 1):
+            raise GridError(f"{option}: {algo} is given seed {', '.join(map(str, twice))} more than once")
+        if negative := [seed for seed in algo_seeds if seed < 0]:
+            raise GridError(f"{option}: {algo} is given the negative seed {', '.join(map(str, negative))}")
     return result
+
+
+def check_counts(n_workers: int | None, n_threads: int | None, n_eval_episodes: int) -> list[str]:
+    """
+    What is wrong with the grid's counts, checked before the results folder's lock is taken.
+
+    :param n_workers: ``--n-workers`` (``None``: the default)
+    :param n_threads: ``--n-threads`` (``None``: the default)
+    :param n_eval_episodes: ``--n-eval-episodes``
+    :return: one message per count below 1
+    """
+    counts = {"--n-workers": n_workers, "--n-threads": n_threads, "--n-eval-episodes": n_eval_episodes}
+    return [f"{option} must be at least 1, got {value}" for option, value in counts.items() if value is not None and value < 1]
 
 
 def parse_hyperparams(
@@ -108,22 +142,45 @@ def parse_hyperparams(
     """
     result: dict[str, dict[str, Any]] = {algo: {} for algo in algos}
     for item in values or ():
-        target, sep, value = item.partition("=")
-        algo, colon, key = target.partition(":")
-        message = None
-        if not sep or not colon or algo not in result or not key:
-            message = f"--hyperparams: {item!r} is not ALGO:KEY=VALUE with ALGO one of --algos {list(algos)}"
-        else:
-            try:
-                result[algo][key] = yaml.safe_load(value)
-            except yaml.YAMLError as error:
-                first_line = str(error).splitlines()[0]
-                message = f"--hyperparams: the value of {item!r} is not valid YAML ({first_line})"
-        if message is not None:
+        algo, _, _ = item.partition(":")
+        parsed = _parse_override(item, "--hyperparams", item)
+        if isinstance(parsed, str) or algo not in result:
+            other = f"--hyperparams: {item!r} is for {algo!r}, not one of --algos {list(algos)}"
+            message = parsed if isinstance(parsed, str) else other
             if errors is None:
                 raise GridError(message)
             errors.append(message)
+        else:
+            result[algo].update(parsed)
     return result
+
+
+def _parse_override(override: str, option: str, item: str) -> dict[str, Any] | str:
+    """
+    ``ALGO:KEY=VALUE`` read into ``{KEY: VALUE}`` (VALUE as YAML), or what is wrong with it.
+
+    :param override: the ``ALGO:KEY=VALUE`` text
+    :param option: the option it comes from, for the message
+    :param item: the option's whole item, for the message
+    :return: ``{KEY: VALUE}``, or the message
+    """
+    target, sep, value = override.partition("=")
+    algo, colon, key = target.partition(":")
+    form = "NAME=ALGO:KEY=VALUE" if option == "--variant" else "ALGO:KEY=VALUE"
+    # name what is missing: "meso:" lacks its KEY, it is not a value that is not YAML
+    if not colon:
+        missing = "ALGO: before KEY" if sep else ":KEY=VALUE"
+    elif not algo or not key:
+        missing = "ALGO" if not algo else "KEY" if sep else "KEY=VALUE"
+    else:
+        missing = "" if sep else "=VALUE"
+    if missing:
+        return f"{option}: {item!r} is not {form} (no {missing})"
+    try:
+        return {key: yaml.safe_load(value)}
+    except yaml.YAMLError as error:
+        first_line = str(error).splitlines()[0]
+        return f"{option}: the value of {item!r} is not valid YAML ({first_line})"
 
 
 def parse_variants(
@@ -135,21 +192,29 @@ def parse_variants(
     algorithm's ``--hyperparams`` plus its own, and goes by ``NAME`` in the results folder and the report.
 
     :param values: the option's items
-    :param algos: the grid's algorithms (a variant may not take one of their names)
+    :param algos: the grid's algorithms (a variant may not take one of their names; :func:`validate_grid` refuses
+        every known algorithm's name)
     :param errors: where to append what is wrong (default: raise :class:`GridError` at the first)
     :return: ``{name: (algo, {key: value})}``
     """
     result: dict[str, tuple[str, dict[str, Any]]] = {}
     for item in values or ():
         name, sep, rest = item.partition("=")
-        if not sep or not name or name in algos or "/" in name:
-            message = f"--variant: {item!r} is not NAME=ALGO:KEY=VALUE with a NAME other than --algos {list(algos)}"
+        algo = rest.partition(":")[0]
+        overrides = _parse_override(rest, "--variant", item)
+        if not sep or not name:
+            message = f"--variant: {item!r} is not NAME=ALGO:KEY=VALUE (no {'NAME' if sep else '=ALGO:KEY=VALUE'})"
+        elif not VARIANT_NAME.fullmatch(name):
+            message = (
+                f"--variant: the name {name!r} is not a folder name: letters, digits and _ . - only, starting "
+                "with a letter or digit"
+            )
+        elif name.lower() in map(str.lower, algos):
+            message = f"--variant: the name {name!r} is one of --algos {list(algos)}: give the variant its own name"
+        elif isinstance(overrides, str):
+            message = overrides
         else:
-            parsed = parse_hyperparams([rest], [rest.partition(":")[0]], errors=[])
-            (algo, overrides), *_ = parsed.items()
-            if not overrides:
-                message = f"--variant: {item!r} is not NAME=ALGO:KEY=VALUE (the value must be valid YAML)"
-            elif name in result and result[name][0] != algo:
+            if name in result and result[name][0] != algo:
                 message = f"--variant: {name!r} is given as a variant of both {result[name][0]!r} and {algo!r}"
             else:
                 result.setdefault(name, (algo, {}))[1].update(overrides)
@@ -201,6 +266,11 @@ def validate_grid(
     for option, algo in [*(("--algos", a) for a in algos), *(("--variant", a) for a, _ in variants.values())]:
         if algo not in classes:
             errors.append(f"{option}: unknown algorithm {algo!r} (known: {', '.join(sorted(classes))})")
+    known = {name.lower() for name in classes}
+    for name, (algo, _) in variants.items():
+        # "sac=meso:beta=0" would label MeSO runs "sac" in the results and the report
+        if name.lower() in known:
+            errors.append(f"--variant: the name {name!r} (a variant of {algo}) is an algorithm's name: give it its own")
     errors += [error for env_id in envs if (error := _check_env(env_id)) is not None]
     variant_overrides = {name: (algo, {**hyperparams.get(algo, {}), **own}) for name, (algo, own) in variants.items()}
     for label, (algo, overrides) in {**{a: (a, o) for a, o in hyperparams.items()}, **variant_overrides}.items():
@@ -225,7 +295,7 @@ def eval_freq_per_env(
     about ``EVALUATIONS_PER_SHORT_RUN`` evaluations is used instead, so short grids still draw curves; where a given
     interval exceeds a budget, a warning says that only the final evaluation will be made.
     """
-    eval_freq = parse_per_env(values, envs, DEFAULT_EVAL_FREQ, "--eval-freq")
+    eval_freq = parse_per_env(values, envs, DEFAULT_EVAL_FREQ, "--eval-freq", minimum=1)
     for env in envs:
         budget = n_timesteps[env]
         if not budget or eval_freq[env] <= budget:
@@ -273,6 +343,7 @@ def build_grid(
     :param variants: ``{name: (algo, hyperparameter overrides)}`` (see :func:`parse_variants`), run with the base
         algorithm's overrides plus their own, and the seeds ``seeds[name]`` (default: the base algorithm's)
     :return: the runs
+    :raises GridError: two runs would share a run folder (a seed, algorithm or env given twice)
     """
     hyperparams = hyperparams or {}
     cells = [(algo, "", hyperparams.get(algo, {}), seeds[algo]) for algo in algos]
@@ -299,8 +370,26 @@ def build_grid(
         for algo, variant, overrides, cell_seeds in cells
         for seed in cell_seeds
     ]
-
+    if duplicates := duplicate_runs(specs):
+        raise GridError("; ".join(duplicates))
     return sorted(specs, key=estimated_cost, reverse=True)
+
+
+def duplicate_runs(specs: Sequence[RunSpec]) -> list[str]:
+    """
+    Runs of a grid that would share a run folder: two processes in one folder corrupt it (a seed, an algorithm or
+    an env given twice, or two ids that name one folder).
+
+    :return: one message per shared folder (empty when every run has its own)
+    """
+    counts = Counter(spec.relative_dir() for spec in specs)
+    names = {spec.relative_dir(): spec.name for spec in specs}
+    return [
+        f"{names[folder]} is asked for {count} times (check --seeds, --algo-seeds, --algos, --envs): one run folder "
+        "holds one run"
+        for folder, count in counts.items()
+        if count > 1
+    ]
 
 
 def estimated_cost(spec: RunSpec) -> float:

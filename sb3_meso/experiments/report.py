@@ -13,15 +13,23 @@ For each environment, a table with one row per algorithm:
 Figures (PNG, under ``figures/``): learning curves with 95% bootstrap bands (Fig. 4), heatmaps of
 ``|a_t - a_{t-1}|`` of one evaluation episode per algorithm (Fig. 5), policy std (Fig. 6) and ``Qmin`` (Fig. 7) over
 training. ``summary.csv`` holds the table's numbers unrounded.
+
+Only verified runs are read (:class:`~sb3_meso.experiments.store.ResultsStore`), and a row pools the seeds of one
+configuration only: a cell whose runs record different settings (budget, hyperparameters, package versions) is
+left out and listed with the settings that differ. Every file is written anew inside the output folder.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import math
 import os
+import re
+import secrets
 import sys
 import warnings
+from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +45,7 @@ from matplotlib.ticker import EngFormatter
 from scipy import stats
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
-from sb3_meso.experiments.store import ResultsStore
+from sb3_meso.experiments.store import ResultsStore, StoredRun
 
 IQM_MIN_SEEDS = 5
 CONFIDENCE_LEVEL = 0.95
@@ -52,14 +60,17 @@ FIGURE_FILES = {
     "std": "fig6_policy_std.png",
     "q": "fig7_q_values.png",
 }
+# The columns of evaluations.csv the tables and figures read
+REPORTED_COLUMNS = ("timesteps", "mean_return", "action_smoothness", "ctrl_reward", "policy_std", "q_min_mean")
 
 
 def heatmap_file(env_id: str) -> str:
     """
     :param env_id: an environment id
-    :return: the file name of its Fig. 5 heatmap
+    :return: the file name of its Fig. 5 heatmap: a plain name in ``figures/`` whatever the id holds (a namespace's
+        ``/`` or any other character outside letters, digits, ``.``, ``_`` and ``-`` becomes ``_``)
     """
-    return f"fig5_action_diffs_{env_id}.png"
+    return "fig5_action_diffs_" + re.sub(r"[^\w.-]", "_", env_id, flags=re.ASCII) + ".png"
 
 
 def bootstrap_ci(values: Sequence[float]) -> tuple[float, float]:
@@ -105,34 +116,86 @@ def load_runs(
     results_dir: str | os.PathLike,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[tuple[Path, list[str]]]]:
     """
-    Read every run of a results folder through :class:`~sb3_meso.experiments.store.ResultsStore`, which checks each
-    finished run's files against its integrity record and its budget.
+    Read every run of a results folder through :class:`~sb3_meso.experiments.store.ResultsStore`, which checks
+    each run's place in the layout and each finished run's files against its integrity record and its budget; then
+    keep the cells whose runs share one configuration (:func:`_pool_cells`).
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
     :return: the usable finished runs (their ``run.json`` plus ``evaluations`` as a DataFrame, ``action_diffs``
-        when present, and ``path``), the failed runs (their ``run.json`` and ``path``), and the runs left out as
-        incomplete or damaged (their folder and why)
+        when present, and ``path``), the failed runs (their ``run.json`` and ``path``), and what was left out (its
+        folder and why): runs incomplete or damaged, and cells whose runs have different settings
     """
     finished, failed, incomplete = [], [], []
     for stored in ResultsStore(results_dir).runs():
-        if stored.info is not None and stored.info.get("status") != "ok":
-            failed.append({**stored.info, "path": stored.path})
-            continue
-        if not stored.ok:
+        if stored.problems or stored.info is None:
             incomplete.append((stored.path, stored.problems))
+            continue
+        if stored.info.get("status") != "ok":
+            failed.append({**stored.info, "path": stored.path})
             continue
         # A variant (e.g. meso-pathwise) goes by its own name; "zoo_algo" keeps the algorithm it runs
         info = {**stored.info, "path": stored.path, "zoo_algo": stored.info["algo"]}
         info["algo"] = stored.info.get("variant") or stored.info["algo"]
         try:
-            info["evaluations"] = pd.read_csv(stored.path / EVALUATIONS_FILE)
+            info["evaluations"] = _read_numbers(stored.path / EVALUATIONS_FILE, REPORTED_COLUMNS)
             diffs_file = stored.path / ACTION_DIFFS_FILE
-            info["action_diffs"] = pd.read_csv(diffs_file) if diffs_file.is_file() else None
+            diffs = _read_numbers(diffs_file, ("timesteps",)) if diffs_file.is_file() else None
+            # A header without rows records no episode: the heatmap says so, as for a run without the file
+            info["action_diffs"] = diffs if diffs is not None and len(diffs) else None
         except (OSError, ValueError, pd.errors.ParserError) as error:
             incomplete.append((stored.path, [f"cannot be read: {type(error).__name__}: {error}"]))
             continue
-        finished.append(info)
-    return finished, failed, incomplete
+        finished.append((info, stored))
+    pooled, mixed = _pool_cells(finished)
+    return pooled, failed, incomplete + mixed
+
+
+def _read_numbers(path: Path, columns: Sequence[str]) -> pd.DataFrame:
+    """
+    A CSV file of a run, with ``columns`` checked to be there and to hold numbers.
+
+    :raises ValueError: naming the file and the columns that are not
+    """
+    table = pd.read_csv(path)
+    bad = [name for name in columns if name not in table or not pd.api.types.is_numeric_dtype(table[name])]
+    if bad:
+        raise ValueError(f"{path.name}: column(s) {', '.join(bad)} missing or not numbers")
+    return table
+
+
+def _pool_cells(
+    runs: Sequence[tuple[dict[str, Any], StoredRun]],
+) -> tuple[list[dict[str, Any]], list[tuple[Path, list[str]]]]:
+    """
+    The runs whose cell (environment and algorithm or variant) holds one configuration, and the cells that mix
+    several: the runs of such a cell are not averaged into one row (nothing says which configuration is the cell's),
+    but left out, listed with each setting that differs and which seeds have which value.
+
+    :param runs: the usable finished runs (as :func:`load_runs` returns them) with their stored run
+    :return: the runs of one-configuration cells, in the given order, and the mixed cells (folder, why)
+    """
+    cells: dict[tuple[str, str], list[tuple[dict[str, Any], dict[str, str]]]] = defaultdict(list)
+    for info, stored in runs:
+        cells[(info["env_id"], info["algo"])].append((info, stored.settings))
+    mixed, refused = [], set()
+    for cell, group in cells.items():
+        keys = sorted(set().union(*(settings for _, settings in group)))
+        differing = [key for key in keys if len({settings.get(key) for _, settings in group}) > 1]
+        if not differing:
+            continue
+        refused.add(cell)
+        details = []
+        for key in differing:
+            seeds: dict[str | None, list[str]] = defaultdict(list)
+            for info, settings in sorted(group, key=lambda run: run[0]["seed"]):
+                seeds[settings.get(key)].append(str(info["seed"]))
+            values = [
+                f"{(value or '(not recorded)')[:60]} (seed{'s' * (len(s) > 1)} {' '.join(s)})" for value, s in seeds.items()
+            ]
+            details.append(f"{key}: {', '.join(values)}")
+        reason = f"{len(group)} runs with different settings, not pooled into one row: {'; '.join(details)}"
+        mixed.append((group[0][0]["path"].parent, [reason]))
+    return [info for info, _ in runs if (info["env_id"], info["algo"]) not in refused], mixed
 
 
 def _algo_order(algos: Sequence[str]) -> list[str]:
@@ -317,6 +380,47 @@ def _colors(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return {algo: palette[i % len(palette)] for i, algo in enumerate(_algo_order([r["algo"] for r in runs]))}
 
 
+def _write_file(path: Path, data: bytes) -> None:
+    """
+    Write ``path`` anew: into a temporary file beside it, then renamed over it. A symbolic link in its place is so
+    replaced, not followed (a crafted results folder cannot make the report overwrite a file elsewhere), and no
+    reader ever sees half a file.
+
+    :param path: the file
+    :param data: its content
+    """
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    # O_EXCL: the temporary name is created here, never an existing file or a link planted under that name
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as file:
+            file.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    """Write ``fig`` as a PNG file (through :func:`_write_file`) and close it."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    _write_file(path, buffer.getvalue())
+
+
+def _figures_folder(output_dir: Path) -> Path:
+    """
+    ``output_dir/figures``, created. A symbolic link in its place is removed first (its target is not touched):
+    writing through it would write outside the output folder.
+    """
+    figures = output_dir / FIGURES_DIR
+    if figures.is_symlink():
+        figures.unlink()
+    figures.mkdir(parents=True, exist_ok=True)
+    return figures
+
+
 def _plot_over_training(runs: Sequence[dict[str, Any]], column: str, ylabel: str, title: str, path: Path) -> None:
     envs = sorted({r["env_id"] for r in runs})
     colors = _colors(runs)
@@ -343,8 +447,7 @@ def _plot_over_training(runs: Sequence[dict[str, Any]], column: str, ylabel: str
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save_figure(fig, path)
 
 
 def _plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
@@ -376,8 +479,7 @@ def _plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
     fig.tight_layout()
     if image is not None:
         fig.colorbar(image, ax=axes[:, 0].tolist(), shrink=0.9, label="|a_t - a_(t-1)|")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save_figure(fig, path)
 
 
 def write_report(
@@ -386,12 +488,17 @@ def write_report(
     claims: Sequence[tuple[str, str]] = (("meso", "sac"),),
 ) -> tuple[Path, list[tuple[Path, list[str]]]]:
     """
-    Write ``report.md``, ``summary.csv`` and the figures.
+    Write ``report.md``, ``summary.csv`` and the figures, each as a new file (a symbolic link in the place of one,
+    or of ``figures/``, is replaced, never written through).
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
     :param output_dir: where to write (default: ``results_dir``)
     :param claims: ``(algorithm, baseline)`` pairs whose claims table to write (a pair without runs gets a line saying so)
-    :return: the path of ``report.md``, and the runs left out as incomplete or damaged (folder, reasons)
+    :return: the path of ``report.md``, and what was left out (folder, reasons): runs incomplete or damaged, and
+        cells whose runs have different settings
+    :raises SystemExit: with a one-line message, when ``results_dir`` is not a folder or holds no usable finished
+        run (nothing is written)
+    :raises OSError: the output cannot be written
     """
     results_dir = Path(results_dir)
     if not results_dir.is_dir():
@@ -401,10 +508,11 @@ def write_report(
     if not runs:
         reasons = "".join(f"\n  {path}: {'; '.join(problems)}" for path, problems in incomplete)
         raise SystemExit(f"sb3-meso report: no usable finished runs under {results_dir}{reasons}")
-    figures = output_dir / FIGURES_DIR
-    figures.mkdir(parents=True, exist_ok=True)
+    figures = _figures_folder(output_dir)
+    # A link in the place of figures/ (now replaced) is the report's own output, not a run the results folder lacks
+    incomplete = [(path, problems) for path, problems in incomplete if path != figures]
     table = summarize(runs)
-    table.to_csv(output_dir / SUMMARY_FILE, index=False)
+    _write_file(output_dir / SUMMARY_FILE, table.to_csv(index=False).encode())
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -491,7 +599,7 @@ def write_report(
         lines += [f"- `{os.path.relpath(path, output_dir)}`: {'; '.join(problems)}" for path, problems in incomplete]
         lines.append("")
     report = output_dir / REPORT_FILE
-    report.write_text("\n".join(lines))
+    _write_file(report, "\n".join(lines).encode())
     return report, incomplete
 
 
@@ -514,7 +622,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--strict",
         action="store_true",
-        help="exit with status 1 if any run is incomplete or damaged (it is left out either way)",
+        help="exit with status 1 if any run is incomplete or damaged, or a cell mixes settings (left out either way)",
     )
     args = parser.parse_args(argv)
     pairs = []
@@ -523,7 +631,12 @@ def main(argv: list[str] | None = None) -> None:
         if not sep or not algo or not baseline:
             parser.error(f"--claims: {item!r} is not ALGO:BASELINE")
         pairs.append((algo, baseline))
-    report, incomplete = write_report(args.results_dir, args.output_dir, pairs)
+    try:
+        report, incomplete = write_report(args.results_dir, args.output_dir, pairs)
+    except OSError as error:
+        # An output folder that is a file, below a file or read-only: one line, as for an unusable results folder
+        output = args.output_dir or args.results_dir
+        raise SystemExit(f"sb3-meso report: cannot write the report into {output} ({error})") from None
     for path, problems in incomplete:
         print(f"left out {path}: {'; '.join(problems)}", file=sys.stderr)
     print(f"wrote {report}")

@@ -13,8 +13,11 @@ import contextlib
 import ctypes
 import dataclasses
 import datetime
+import io
+import json
 import os
 import platform
+import shutil
 import signal
 import socket
 import sys
@@ -22,13 +25,23 @@ import tempfile
 import threading
 import time
 import traceback
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from sb3_meso.experiments.store import LOG_FILE, ResultsStore
+from sb3_meso.experiments.store import LOG_FILE, ResultsStore, env_folder
 
 # Set to "ALGO/ENV/SEED" to make that run raise (tests of the crash path without a broken env).
 FAIL_ENV_VAR = "SB3_MESO_COMPARE_FAIL"
+# A dask worker runs in a temporary folder named <prefix><pid>@<host>@...: a folder left by a killed worker is
+# recognised, and removed, from its name
+RUN_TMP_PREFIX = "sb3_meso_run_"
+# What a local worker sends its parent once its run is committed (anything else it sends is why it could not be)
+COMMITTED = ""
+
+
+class RunRetried(RuntimeError):
+    """dask started a grid run again after the worker running it died: a run is not retried."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,10 +94,10 @@ class RunSpec:
 
     def relative_dir(self) -> Path:
         """Folder of this run relative to the results folder."""
-        return Path(self.env_id) / self.label / f"seed_{self.seed}"
+        return Path(env_folder(self.env_id)) / self.label / f"seed_{self.seed}"
 
 
-# The settings that make two runs of the same algo/env/seed different experiments.
+# The settings that make two runs of the same algo/env/seed different experiments (run.json's "spec").
 SPEC_KEYS = ("algo", "env_id", "seed", "n_timesteps", "eval_freq", "n_eval_episodes", "hyperparams")
 
 
@@ -108,21 +121,15 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
-    """Train one run into ``out_dir`` with the zoo's ExperimentManager; return the hyperparameters used."""
-    import torch as th
+def _experiment_manager(spec: RunSpec, out_dir: Path) -> Any:
+    """The zoo's ``ExperimentManager`` of a run that writes into ``out_dir`` (creating it writes nothing)."""
     from rl_zoo3.exp_manager import ExperimentManager
 
-    from sb3_meso.callbacks import PaperMetricsCallback
     from sb3_meso.zoo import default_conf_file, register_meso_in_zoo
 
-    th.set_num_threads(spec.n_threads)
     register_meso_in_zoo()
-    if os.environ.get(FAIL_ENV_VAR) == spec.name:
-        raise RuntimeError(f"failure injected by {FAIL_ENV_VAR}={spec.name}")
-
     args = argparse.Namespace(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name != "variant"})
-    exp_manager = ExperimentManager(
+    return ExperimentManager(
         args,
         spec.algo,
         spec.env_id,
@@ -137,6 +144,19 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         device=spec.device,
         config=default_conf_file(spec.algo),
     )
+
+
+def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
+    """Train one run into ``out_dir`` with the zoo's ExperimentManager; return the hyperparameters used."""
+    import torch as th
+
+    from sb3_meso.callbacks import PaperMetricsCallback
+
+    th.set_num_threads(spec.n_threads)
+    if os.environ.get(FAIL_ENV_VAR) == spec.name:
+        raise RuntimeError(f"failure injected by {FAIL_ENV_VAR}={spec.name}")
+
+    exp_manager = _experiment_manager(spec, out_dir)
     result = exp_manager.setup_experiment()
     assert result is not None
     model, saved_hyperparams = result
@@ -158,6 +178,23 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams)}
 
 
+def zoo_hyperparams(spec: RunSpec) -> dict[str, Any] | None:
+    """
+    The hyperparameters a run will use, as its ``run.json`` records them once it has finished (``hyperparams``):
+    its hyperparameter file's entry for its env with its overrides on top, read as the zoo reads them.
+
+    :param spec: the run
+    :return: the hyperparameters, or ``None`` if the zoo finds none (the run will fail, saying so)
+    """
+    try:
+        # os.devnull: a log folder nothing can be written to (reading the hyperparameters writes nothing anyway)
+        with contextlib.redirect_stdout(io.StringIO()):  # the zoo prints what it reads
+            _, saved_hyperparams = _experiment_manager(spec, Path(os.devnull)).read_hyperparameters()
+    except Exception:  # no entry for the env, no file for the algorithm, an unparsable file: the run itself says which
+        return None
+    return dict(saved_hyperparams)
+
+
 def base_info(spec: RunSpec) -> dict[str, Any]:
     """The part of a run's ``run.json`` known before it starts (also what a run that died without one gets)."""
     info: dict[str, Any] = {
@@ -168,6 +205,26 @@ def base_info(spec: RunSpec) -> dict[str, Any]:
     }
     del info["hyperparams"]
     return info
+
+
+def expected_info(spec: RunSpec) -> dict[str, Any]:
+    """
+    The ``run.json`` a run will commit once finished, as far as it is known before it starts: all of its settings
+    (:attr:`~sb3_meso.experiments.store.StoredRun.settings`: its spec, the hyperparameters the zoo will resolve from
+    its hyperparameter file and overrides, its budget, the packages' versions), none of what only the run itself
+    records (times, host, integrity). A finished run of the same cell with other settings is another configuration.
+
+    :param spec: the run
+    :return: the expected ``run.json`` (``status: "ok"``)
+    """
+    info = {**base_info(spec), "status": "ok", "versions": _versions()}
+    hyperparams = zoo_hyperparams(spec)
+    if hyperparams is not None:
+        info["hyperparams"] = hyperparams
+        # the budget _train records: the zoo's own where the spec leaves it (0), read as the zoo reads it
+        with contextlib.suppress(KeyError, TypeError, ValueError):
+            info["n_timesteps"] = spec.n_timesteps or int(hyperparams["n_timesteps"])
+    return json.loads(json.dumps(info, default=str))
 
 
 def execute_run(spec: RunSpec, out_dir: str | os.PathLike) -> dict[str, Any]:
@@ -218,29 +275,97 @@ def _exit_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, daemon=True, name="sb3-meso-parent-watch").start()
 
 
-def run_in_process(spec: RunSpec, results_dir: str, parent_pid: int) -> None:
+def run_in_process(spec: RunSpec, results_dir: str, parent_pid: int, outcome: Connection) -> None:
     """
-    Entry of a local worker process, one per run: run into the run's staging folder, then commit it.
+    Entry of a local worker process, one per run: run into the run's staging folder, then commit it, and tell the
+    parent which of the two happened: :data:`COMMITTED`, or why the run's files could not be written (a full disk,
+    say). The parent takes a run whose process ends without saying :data:`COMMITTED`, or with an exit code other
+    than 0, as failed.
 
     :param spec: the run
     :param results_dir: the grid's results folder (its ``compare`` process holds the lock)
     :param parent_pid: the ``compare`` process, whose death ends this one
+    :param outcome: where to send what happened
     """
     _exit_with_parent(parent_pid)
     store = ResultsStore(results_dir)
-    staging = store.begin(*spec.key)
-    store.commit(*spec.key, execute_run(spec, staging))
+    try:
+        staging = store.begin(*spec.key)
+        store.commit(*spec.key, execute_run(spec, staging))
+    except Exception as error:
+        outcome.send(f"could not write its results: {type(error).__name__}: {error}")
+        sys.exit(1)
+    outcome.send(COMMITTED)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_run_folders(tmp_dir: str | os.PathLike | None = None) -> list[Path]:
+    """
+    Remove the temporary run folders that dask worker processes of this host left when they were killed (a SIGKILL
+    leaves no time to clean up): those whose process, named in the folder's name, is gone.
+
+    :param tmp_dir: where to look (default: the temporary folder)
+    :return: the folders removed
+    """
+    removed = []
+    for path in Path(tmp_dir or tempfile.gettempdir()).glob(f"{RUN_TMP_PREFIX}*@*@*"):
+        pid, host, _ = path.name.removeprefix(RUN_TMP_PREFIX).split("@", 2)
+        # the host: a temporary folder shared between machines must not lose a live run of another one
+        if pid.isdigit() and host == socket.gethostname() and not _process_alive(int(pid)):
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return removed
+
+
+def _refuse_a_rerun() -> None:
+    """
+    Fail at once if dask is running this task again: a scheduler reruns a task whose worker died (up to its
+    ``distributed.scheduler.allowed-failures``), and a grid run whose worker died must be reported as that run's
+    failure, as the local backend does, not quietly redone. The first attempt leaves its worker's address in the
+    scheduler's metadata.
+
+    :raises RunRetried: this is not the task's first attempt
+    """
+    try:
+        from distributed import get_client, get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):  # not in a dask task
+        return
+    client = get_client()
+    marker = ["sb3-meso-attempt", str(worker.get_current_task())]
+    first = client.get_metadata(marker, default=None)
+    if first is not None:
+        raise RunRetried(
+            f"the dask worker running it ({first}) died: killed (by the out-of-memory killer, say, or by hand) or "
+            "crashed; a grid run is not retried, so dask's rerun was stopped; a rerun of the same command redoes it "
+            "from scratch"
+        )
+    client.set_metadata(marker, worker.address)
 
 
 def run_remote(spec: RunSpec) -> tuple[dict[str, Any], dict[str, bytes]]:
     """
     Worker entry of the dask backend: run in a local temporary folder and return its files, so that workers need no
-    file system shared with the client.
+    file system shared with the client. A task that dask starts again after its worker died fails at once
+    (:class:`RunRetried`), and the temporary folders of killed workers are removed first.
 
     :param spec: the run
     :return: the content of ``run.json`` and ``{relative path: bytes}`` of every file the run wrote
     """
-    with tempfile.TemporaryDirectory(prefix="sb3_meso_run_") as tmp:
+    remove_stale_run_folders()
+    _refuse_a_rerun()
+    prefix = f"{RUN_TMP_PREFIX}{os.getpid()}@{socket.gethostname()}@"
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
         out_dir = Path(tmp) / "run"
         out_dir.mkdir()
         info = execute_run(spec, out_dir)

@@ -9,6 +9,10 @@ Layout::
                                                 log.txt, zoo/ (the zoo's own output)
     <results>/<env>/<algo>/seed_<seed>.partial  a run in flight, or one a crash interrupted (redone by a rerun)
 
+``<env>`` is the environment id with the ``/`` of a namespace written ``+`` (``ns/Env-v0`` is ``ns+Env-v0``, see
+:func:`env_folder`), ``<algo>`` the algorithm's or variant's name. Nothing is written or deleted through a symbolic
+link below ``<results>`` (:class:`ResultsFolderUnusable`).
+
 A run is written into its ``.partial`` folder, its ``run.json`` (with the integrity record) is written last, and the
 folder is renamed into place: a run folder without ``run.json`` never exists. The integrity record lists the size,
 SHA-256 and row count of the run's CSV files and the last evaluation's timestep; a run counts as finished only when
@@ -18,6 +22,7 @@ its record matches the files on disk and its last evaluation reached the run's b
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import itertools
 import json
@@ -38,10 +43,67 @@ LOCK_FILE = ".sb3-meso.lock"
 LOG_FILE = "log.txt"
 # The files whose integrity each run records (the ones the report reads)
 RECORDED_FILES = (EVALUATIONS_FILE, ACTION_DIFFS_FILE)
+# What run.json records about the circumstances of one run rather than about its experiment (dotted: a key of a
+# nested object). Runs that differ only here are one configuration; every other recorded key is a setting
+# (StoredRun.settings). The numerics libraries' versions are circumstances: they can change the digits, not the
+# experiment, while the algorithm's and the environments' packages (sb3_meso, SB3, the zoo, Gymnasium) are settings.
+PER_RUN_KEYS = frozenset(
+    {
+        "seed",
+        "spec.seed",
+        "status",
+        "error",
+        "traceback",
+        "exit_code",
+        "log",
+        "integrity",
+        "host",
+        "started_at",
+        "finished_at",
+        "wall_time_s",
+        "n_threads",
+        "device",
+        "save_model",
+        "tensorboard",
+        "versions.python",
+        "versions.torch",
+        "versions.numpy",
+    }
+)
+# Settings that run.json did not record before they existed, with the value such runs had: a run written then is
+# one configuration with a run written now
+SETTING_DEFAULTS = {"variant": ""}
+NOT_FOLLOWED = "a symbolic link (not followed: runs are read only from real folders and files in the results folder)"
 
 
 class ResultsFolderBusy(RuntimeError):
     """Another process holds the results folder's lock."""
+
+
+class ResultsFolderUnusable(OSError):
+    """
+    The results folder cannot be written where a run needs it: it is a file, read-only, below a file, or a path in
+    it is a symbolic link (which a replace or delete would follow out of the folder).
+    """
+
+
+# Written for the "/" of a namespaced environment id: not a character of Gymnasium's ids, so the id can be read back
+ENV_NAMESPACE_SEPARATOR = "+"
+
+
+def env_folder(env_id: str) -> str:
+    """
+    The folder name of an environment in the layout: its id, with a namespace's ``/`` written
+    :data:`ENV_NAMESPACE_SEPARATOR`, so that ``ns/Env-v0`` is one folder like every other id.
+
+    :param env_id: a Gymnasium environment id
+    :return: one path component
+    :raises ValueError: the id cannot be one folder (empty, ``.``, ``..``, or a ``\\`` or NUL in it)
+    """
+    name = env_id.replace("/", ENV_NAMESPACE_SEPARATOR)
+    if name in ("", ".", "..") or "\\" in name or "\0" in name:
+        raise ValueError(f"environment id {env_id!r} cannot be a folder of the results layout")
+    return name
 
 
 @dataclass
@@ -63,6 +125,15 @@ class StoredRun:
         """A finished run whose files match its integrity record and reach its budget."""
         return not self.problems and self.info is not None and self.info.get("status") == "ok"
 
+    @property
+    def settings(self) -> dict[str, str]:
+        """
+        The run's configuration as its ``run.json`` records it: every key but :data:`PER_RUN_KEYS`, nested objects
+        flattened to dotted keys (``hyperparams.beta``), each value as JSON text. Runs of one cell (environment and
+        algorithm) are one experiment only when these are equal.
+        """
+        return _flat_settings({**SETTING_DEFAULTS, **(self.info or {})}, "")
+
 
 def _file_record(path: Path) -> dict[str, Any]:
     data = path.read_bytes()
@@ -72,23 +143,145 @@ def _file_record(path: Path) -> dict[str, Any]:
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
+        os.replace(tmp, path)
+    except BaseException:
+        # A full disk must not leave a cut (often empty) temporary file behind
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def _csv_rows(path: Path) -> list[list[str]]:
+    """
+    The rows of a CSV file a run wrote, header first, split at commas (its fields are numbers).
+
+    :raises ValueError: naming the file, when it is empty or a row is cut: the writer ends every row with a line
+        end and writes every field, so a file cut anywhere shows, even without an integrity record
+    """
+    if not path.is_file():  # a FIFO in a crafted folder would block the read forever
+        raise FileNotFoundError(errno.ENOENT, "missing or not a file", str(path))
+    text = path.read_text()
+    rows = [line.split(",") for line in text.splitlines() if line]
+    if not rows:
+        raise ValueError(f"{path.name}: empty file")
+    if not text.endswith("\n"):
+        raise ValueError(f"{path.name}: the last row is cut (no line end)")
+    for number, row in enumerate(rows[1:], start=1):
+        if len(row) != len(rows[0]):
+            raise ValueError(f"{path.name}: row {number} has {len(row)} fields, the header {len(rows[0])}")
+    return rows
+
+
+def _cut_rows(path: Path) -> list[str]:
+    """:return: why the CSV file ``path`` cannot be read whole (see :func:`_csv_rows`), empty when it can"""
+    try:
+        _csv_rows(path)
+    except OSError:
+        return [f"{path.name}: unreadable or not a file"]
+    except ValueError as error:
+        return [str(error)]
+    return []
 
 
 def _evaluation_timesteps(path: Path) -> list[int]:
     """The ``timesteps`` column of an ``evaluations.csv``; ``ValueError`` naming the file if it cannot be read."""
-    lines = path.read_text().splitlines()
-    if not lines:
-        raise ValueError(f"{path.name}: empty file")
-    header = lines[0].split(",")
+    header, *rows = _csv_rows(path)
     if "timesteps" not in header:
         raise ValueError(f"{path.name}: no 'timesteps' column")
     column = header.index("timesteps")
     try:
-        return [int(float(line.split(",")[column])) for line in lines[1:] if line]
-    except (ValueError, IndexError):
-        raise ValueError(f"{path.name}: a row is cut or not numbers") from None
+        return [int(float(row[column])) for row in rows]
+    except (ValueError, OverflowError):
+        raise ValueError(f"{path.name}: a timestep is not a number") from None
+
+
+def _flat_settings(info: dict[str, Any], prefix: str) -> dict[str, str]:
+    """``info`` without :data:`PER_RUN_KEYS`, nested objects as dotted keys, values as JSON text (see ``settings``)."""
+    flat = {}
+    for key, value in info.items():
+        dotted = f"{prefix}{key}"
+        if dotted in PER_RUN_KEYS:
+            continue
+        if isinstance(value, dict):
+            flat.update(_flat_settings(value, f"{dotted}."))
+        else:
+            flat[dotted] = json.dumps(value, sort_keys=True, default=str)
+    return flat
+
+
+def _is_number(value: Any) -> bool:
+    # JSON's true and false are not numbers, although Python's bool is an int
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _is_file_name(name: Any) -> bool:
+    """Whether ``name`` names a file directly inside a folder: no separator, not ``.``, ``..``, empty or with NUL."""
+    return isinstance(name, str) and name not in ("", ".", "..") and not any(c in name for c in "/\\\0")
+
+
+def _is_file_record(record: Any) -> bool:
+    """Whether ``record`` has the shape of :func:`_file_record`'s result."""
+    return (
+        isinstance(record, dict)
+        and set(record) == {"bytes", "sha256", "rows"}
+        and _is_number(record["bytes"])
+        and _is_number(record["rows"])
+        and isinstance(record["sha256"], str)
+    )
+
+
+def _field_problems(info: dict[str, Any]) -> list[str]:
+    """What a finished run's ``run.json`` lacks of the fields a reader relies on: the budget and the wall time."""
+    found = []
+    budget = info.get("n_timesteps")
+    if budget is None:
+        # Without it (and without an integrity record, in old runs) a run cut after any evaluation would pass
+        found.append(f"{RUN_FILE}: no n_timesteps (the budget), so the run cannot be checked for completeness")
+    elif type(budget) is not int or budget < 1:
+        found.append(f"{RUN_FILE}: n_timesteps is {budget!r:.40}, not a number of steps")
+    wall_time = info.get("wall_time_s")
+    if not _is_number(wall_time):
+        found.append(f"{RUN_FILE}: wall_time_s is {'missing' if wall_time is None else repr(wall_time)[:40]}")
+    return found
+
+
+def _readable_record(path: Path) -> dict[str, Any] | None:
+    """:func:`_file_record` of ``path``, or ``None`` if it cannot be read."""
+    try:
+        return _file_record(path)
+    except OSError:
+        return None
+
+
+def _integrity_problems(path: Path, record: Any) -> list[str]:
+    """Why a run's files do not match its integrity record, or why the record itself cannot be used."""
+    files = record.get("files") if isinstance(record, dict) else None
+    if not isinstance(files, dict):
+        return [f"{RUN_FILE}: the integrity record is {record!r:.60}, not {{'files': {{name: record}}}}"]
+    # A file the report reads must be vouched for: a record that leaves one out would let any content through
+    found = [f"{name}: not in the integrity record" for name in RECORDED_FILES if name not in files and (path / name).exists()]
+    for name, expected in files.items():
+        if not _is_file_name(name):
+            # Read it and a crafted record would make the report read any file of the machine
+            found.append(f"{RUN_FILE}: the integrity record names {name!r:.60}, not a file of the run folder")
+            continue
+        file = path / name
+        if not _is_file_record(expected):
+            found.append(f"{RUN_FILE}: the integrity record of {name} is {expected!r:.60}, not a file record")
+        elif file.is_symlink():
+            found.append(f"{name}: {NOT_FOLLOWED}")
+        elif not file.is_file():
+            found.append(f"{name}: missing")
+        elif (actual := _readable_record(file)) is None:
+            found.append(f"{name}: unreadable")
+        elif actual != expected:
+            found.append(
+                f"{name}: differs from its integrity record ({actual['rows']} rows, {actual['bytes']} bytes; "
+                f"recorded {expected['rows']} rows, {expected['bytes']} bytes)"
+            )
+    return found
 
 
 class ResultsStore:
@@ -104,13 +297,40 @@ class ResultsStore:
     # --- layout -----------------------------------------------------------------------------------------
 
     def run_dir(self, env_id: str, algo: str, seed: int) -> Path:
-        """:return: the folder of a committed run"""
-        return self.root / env_id / algo / f"seed_{seed}"
+        """
+        :return: the folder of a committed run
+        :raises ValueError: ``env_id`` or ``algo`` cannot be one folder of the layout
+        """
+        if algo in ("", ".", "..") or "/" in algo or "\\" in algo or "\0" in algo:
+            raise ValueError(f"algorithm or variant name {algo!r} cannot be a folder of the results layout")
+        return self.root / env_folder(env_id) / algo / f"seed_{int(seed)}"
 
     def staging_dir(self, env_id: str, algo: str, seed: int) -> Path:
         """:return: the folder a run is written into before it is committed"""
         final = self.run_dir(env_id, algo, seed)
         return final.with_name(final.name + PARTIAL_SUFFIX)
+
+    def check_writable(self, env_id: str, algo: str, seed: int) -> None:
+        """
+        Refuse to write a run where a write or delete could leave the results folder, or could not happen: a
+        symbolic link below the root on the way to the run's folders (a replace would delete through it), or an
+        existing folder on that way that is not a writable folder.
+
+        :raises ResultsFolderUnusable: with the path and why
+        """
+        for target in (self.run_dir(env_id, algo, seed), self.staging_dir(env_id, algo, seed)):
+            path = self.root
+            for part in target.relative_to(self.root).parts:
+                path = path / part
+                if path.is_symlink():
+                    raise ResultsFolderUnusable(
+                        f"{path} is a symbolic link (to {os.readlink(path)}): sb3-meso compare does not write or "
+                        "delete through links in a results folder; replace it by a real folder, or use another "
+                        "--results-dir"
+                    )
+                if path.exists() and not (path.is_dir() and os.access(path, os.W_OK | os.X_OK)):
+                    why = "is not a folder" if not path.is_dir() else "is not writable"
+                    raise ResultsFolderUnusable(f"{path} {why}: the run {algo}/{env_id}/{seed} cannot be written")
 
     # --- the lock ---------------------------------------------------------------------------------------
 
@@ -120,14 +340,27 @@ class ResultsStore:
         Hold the folder's lock: one writer at a time. Raises :class:`ResultsFolderBusy` at once if another process
         holds it. The operating system releases it if the holder dies, however it dies.
         """
-        self.root.mkdir(parents=True, exist_ok=True)
-        file_lock = FileLock(self.root / LOCK_FILE)
+        lock_path = self.root / LOCK_FILE
         try:
+            if self.root.exists() and not self.root.is_dir():
+                raise ResultsFolderUnusable("it is not a folder")
+            self.root.mkdir(parents=True, exist_ok=True)
+            if lock_path.is_symlink():  # older filelock versions open (and truncate) a link's target
+                raise ResultsFolderUnusable(f"{lock_path} is a symbolic link")
+            if not os.access(self.root, os.W_OK | os.X_OK):
+                raise PermissionError(f"{self.root} is not writable")
+            file_lock = FileLock(lock_path)
             file_lock.acquire(timeout=0)
         except Timeout:
             raise ResultsFolderBusy(
-                f"{self.root} is in use by another `sb3-meso compare` (it holds {self.root / LOCK_FILE}); "
+                f"{self.root} is in use by another `sb3-meso compare` (it holds {lock_path}); "
                 "wait for it to finish, or use another --results-dir"
+            ) from None
+        except OSError as error:
+            # A file, a path below a file, a read-only folder: one line, not a traceback
+            reason = error if isinstance(error, ResultsFolderUnusable) or not error.strerror else error.strerror
+            raise ResultsFolderUnusable(
+                f"{self.root} cannot be used as a results folder ({reason}); use another --results-dir"
             ) from None
         try:
             yield
@@ -138,6 +371,7 @@ class ResultsStore:
 
     def begin(self, env_id: str, algo: str, seed: int) -> Path:
         """Empty the run's staging folder (a crashed attempt's leftovers) and return it, created."""
+        self.check_writable(env_id, algo, seed)
         staging = self.staging_dir(env_id, algo, seed)
         if staging.exists():
             shutil.rmtree(staging)
@@ -146,6 +380,7 @@ class ResultsStore:
 
     def discard_staging(self, env_id: str, algo: str, seed: int) -> None:
         """Remove a run's staging folder, if any."""
+        self.check_writable(env_id, algo, seed)
         staging = self.staging_dir(env_id, algo, seed)
         if staging.exists():
             shutil.rmtree(staging)
@@ -157,6 +392,7 @@ class ResultsStore:
 
         :return: the ``run.json`` written
         """
+        self.check_writable(env_id, algo, seed)
         staging = self.staging_dir(env_id, algo, seed)
         info = {**info, "integrity": self.integrity_record(staging)}
         _write_json_atomic(staging / RUN_FILE, info)
@@ -168,6 +404,7 @@ class ResultsStore:
 
     def record_failure(self, env_id: str, algo: str, seed: int, info: dict[str, Any]) -> dict[str, Any]:
         """Commit a run that died without writing its ``run.json`` (its log, if any, stays with it)."""
+        self.check_writable(env_id, algo, seed)
         staging = self.staging_dir(env_id, algo, seed)
         staging.mkdir(parents=True, exist_ok=True)
         return self.commit(env_id, algo, seed, {**info, "status": "error"})
@@ -204,50 +441,114 @@ class ResultsStore:
     # --- reading ----------------------------------------------------------------------------------------
 
     def read(self, env_id: str, algo: str, seed: int) -> StoredRun | None:
-        """:return: the committed run, checked, or ``None`` if there is none"""
+        """
+        :return: the committed run, checked, or ``None`` if there is none; one reached through a symbolic link
+            below the root is returned damaged, unread
+        """
         path = self.run_dir(env_id, algo, seed)
+        if any(self.root in link.parents and link.is_symlink() for link in (path, *path.parents)):
+            return StoredRun(path, None, [f"on the way to it, {NOT_FOLLOWED}"])
         return self._read(path) if path.is_dir() else None
 
     def runs(self) -> Iterator[StoredRun]:
-        """Every committed run of the folder, checked, in a stable order (staging folders are not runs)."""
-        for path in sorted(self.root.glob("*/*/seed_*")):
-            if path.is_dir() and not path.name.endswith(PARTIAL_SUFFIX):
-                yield self._read(path)
+        """
+        Every run folder of the layout, checked, in a stable order (staging folders are not runs). Nothing is read
+        through a symbolic link: a link where a layout folder belongs, and a ``seed_*`` entry that is a link or not
+        a folder, are yielded as damaged runs. A folder whose ``run.json`` describes another run (a copy such as
+        ``seed_0.bak``, or a moved run) is damaged too (see :meth:`_read`).
+        """
+        yield from self._walk(self.root, depth=2)
 
-    @staticmethod
-    def _read(path: Path) -> StoredRun:
+    def _walk(self, folder: Path, depth: int) -> Iterator[StoredRun]:
+        """
+        The runs below ``folder``: its ``seed_*`` entries at ``depth`` 0, else those of its real subfolders.
+
+        :param folder: a folder of the layout
+        :param depth: how many layout levels lie between ``folder`` and its runs' folders
+        """
         try:
-            info = json.loads((path / RUN_FILE).read_text())
+            entries = sorted(folder.iterdir())
+        except OSError as error:
+            yield StoredRun(folder, None, [f"cannot be listed ({error.strerror or error})"])
+            return
+        for entry in entries:
+            if depth > 0:
+                # Files beside the layout's folders (report.md, the lock) are no runs; a link to a folder may hold some
+                if entry.is_symlink() and entry.is_dir():
+                    yield StoredRun(entry, None, [NOT_FOLLOWED])
+                elif not entry.is_symlink() and entry.is_dir():
+                    yield from self._walk(entry, depth - 1)
+            elif entry.name.startswith("seed_") and not entry.name.endswith(PARTIAL_SUFFIX):
+                if entry.is_symlink():
+                    yield StoredRun(entry, None, [NOT_FOLLOWED])
+                elif not entry.is_dir():
+                    yield StoredRun(entry, None, ["not a folder"])
+                else:
+                    yield self._read(entry)
+
+    def _read(self, path: Path) -> StoredRun:
+        """The run in ``path``, a real folder of the layout, checked (:meth:`problems` when it finished)."""
+        run_file = path / RUN_FILE
+        if run_file.is_symlink():
+            return StoredRun(path, None, [f"{RUN_FILE}: {NOT_FOLLOWED}"])
+        try:
+            if not run_file.is_file():  # a FIFO would block the read forever
+                raise FileNotFoundError(run_file)
+            info = json.loads(run_file.read_text())
             if not isinstance(info, dict):
                 raise ValueError("not a JSON object")
         except OSError:
             return StoredRun(path, None, [f"{RUN_FILE}: missing or unreadable"])
         except ValueError as error:
             return StoredRun(path, None, [f"{RUN_FILE}: not valid JSON ({error})"])
-        if info.get("status") != "ok":
-            return StoredRun(path, info)
-        return StoredRun(path, info, ResultsStore.problems(path, info))
+        found = self._layout_problems(path, info)
+        if not found and info.get("status") == "ok":
+            found = self.problems(path, info)
+        return StoredRun(path, info, found)
+
+    def _layout_problems(self, path: Path, info: dict[str, Any]) -> list[str]:
+        """
+        Why ``run.json`` does not describe the run whose folder holds it: its environment, algorithm (or variant)
+        and seed must name exactly this folder. A copy (``seed_0.bak``, ``cp -r seed_0 seed_7``) or a run moved to
+        another algorithm's folder does not, and counting it would count one run twice or under a wrong name.
+        """
+        env_id, algo, variant, seed = (info.get(key) for key in ("env_id", "algo", "variant", "seed"))
+        label = variant or algo
+        names = (env_id, algo, label)
+        if not (all(isinstance(name, str) for name in names) and variant in (None, "", label) and type(seed) is int):
+            return [f"{RUN_FILE}: env_id, algo, variant or seed is missing or of the wrong type"]
+        try:
+            recorded = self.run_dir(env_id, label, seed)
+        except ValueError as error:
+            return [f"{RUN_FILE}: {error}"]
+        if recorded != path:
+            return [
+                f"{RUN_FILE} describes the run {label}/{env_id}/{seed}, whose folder is "
+                f"{recorded.relative_to(self.root)}, not this one (a copy, or a run moved)"
+            ]
+        return []
 
     @staticmethod
     def problems(path: Path, info: dict[str, Any]) -> list[str]:
         """
-        Why a finished run's files cannot be used: they differ from its integrity record, cannot be read, repeat
-        an evaluation, or stop before the budget. Runs written before sb3-meso recorded integrity are checked for
-        the rest.
+        Why a finished run cannot be used: its ``run.json`` lacks its budget or wall time, its integrity record
+        is malformed or names a file outside the run folder, its files are symbolic links, differ from the record,
+        cannot be read, cut a row, repeat an evaluation, or stop before the budget. Runs written before sb3-meso
+        recorded integrity are checked for the rest.
+
+        :param path: the run's folder
+        :param info: its ``run.json``
+        :return: the problems, empty when the run can be used
         """
-        found = []
+        found = _field_problems(info)
+        links = [f"{name}: {NOT_FOLLOWED}" for name in RECORDED_FILES if (path / name).is_symlink()]
+        if links:
+            return [*found, *links]
         record = info.get("integrity")
         if record is not None:
-            for name, expected in record.get("files", {}).items():
-                file = path / name
-                if not file.is_file():
-                    found.append(f"{name}: missing")
-                elif _file_record(file) != expected:
-                    actual = _file_record(file)
-                    found.append(
-                        f"{name}: differs from its integrity record ({actual['rows']} rows, {actual['bytes']} bytes; "
-                        f"recorded {expected['rows']} rows, {expected['bytes']} bytes)"
-                    )
+            found += _integrity_problems(path, record)
+        if (path / ACTION_DIFFS_FILE).exists():
+            found += _cut_rows(path / ACTION_DIFFS_FILE)
         try:
             timesteps = _evaluation_timesteps(path / EVALUATIONS_FILE)
         except OSError:
@@ -259,6 +560,6 @@ class ResultsStore:
             found.append(f"{EVALUATIONS_FILE}: no evaluation")
         elif any(later <= earlier for earlier, later in itertools.pairwise(timesteps)):
             found.append(f"{EVALUATIONS_FILE}: evaluations repeat or go back in time (duplicate rows)")
-        elif budget is not None and timesteps[-1] < int(budget):
+        elif type(budget) is int and timesteps[-1] < budget:
             found.append(f"{EVALUATIONS_FILE}: last evaluation at step {timesteps[-1]}, before the budget {budget}")
         return found
