@@ -31,6 +31,7 @@ from rich.markup import escape
 from sb3_meso.experiments.backends import BackendUnavailable, available_cores, run_grid
 from sb3_meso.experiments.grid import (
     DEFAULT_ALGOS,
+    DEFAULT_CHECKPOINT_FREQ,
     DEFAULT_ENVS,
     DEFAULT_EVAL_FREQ,
     EVALUATIONS_PER_SHORT_RUN,
@@ -104,6 +105,13 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-save-models", action="store_true", help="do not save the trained models")
     parser.add_argument("--tensorboard", action="store_true", help="also write TensorBoard logs (run folder tb/)")
     parser.add_argument("--device", default="auto", help="torch device (default: %(default)s)")
+    parser.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        default=DEFAULT_CHECKPOINT_FREQ,
+        help="environment steps between each run's exact checkpoints, from which a killed run resumes (0: none; "
+        "default: %(default)s; local backend only)",
+    )
     return parser
 
 
@@ -128,6 +136,8 @@ def main(argv: list[str] | None = None) -> None:
     # soft_wrap: lines are not cut at 80 columns when the output goes to a file (a grid's log)
     console = Console(soft_wrap=True)
     errors: list[str] = check_counts(args.n_workers, args.n_threads, args.n_eval_episodes)
+    if args.checkpoint_freq < 0:
+        errors.append(f"--checkpoint-freq must be >= 0 (0: no checkpoints), got {args.checkpoint_freq}")
     hyperparams = parse_hyperparams(args.hyperparams, args.algos, errors)
     variants = parse_variants(args.variant, args.algos, errors)
     errors += validate_grid(args.algos, args.envs, hyperparams, variants)
@@ -151,6 +161,7 @@ def main(argv: list[str] | None = None) -> None:
             tensorboard=args.tensorboard,
             device=args.device,
             variants=variants,
+            checkpoint_freq=args.checkpoint_freq if args.backend == "local" else 0,
         )
     except GridError as error:
         _refuse(console, [str(error)])

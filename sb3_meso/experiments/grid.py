@@ -22,6 +22,9 @@ from sb3_meso.experiments.runner import RunSpec
 DEFAULT_ALGOS = ("meso", "sac", "td3", "ppo")
 DEFAULT_ENVS = ("Pendulum-v1",)
 DEFAULT_EVAL_FREQ = 10_000
+# Exact checkpoints of each run: at 10,000 steps the writes cost a small fraction of a percent of a run's time
+# (benchmarks/checkpoint_cost.py), and a kill costs at most that many steps
+DEFAULT_CHECKPOINT_FREQ = 10_000
 # Evaluations per run when --eval-freq is not given and its default exceeds a budget
 EVALUATIONS_PER_SHORT_RUN = 20
 ON_POLICY_ALGOS = frozenset({"ppo", "a2c", "trpo", "ars", "ppo_lstm"})
@@ -325,6 +328,7 @@ def build_grid(
     tensorboard: bool = False,
     device: str = "auto",
     variants: dict[str, tuple[str, dict[str, Any]]] | None = None,
+    checkpoint_freq: int = 0,
 ) -> list[RunSpec]:
     """
     The grid's runs, most expensive first (so the last runs of a parallel grid are short ones).
@@ -342,6 +346,7 @@ def build_grid(
     :param device: torch device
     :param variants: ``{name: (algo, hyperparameter overrides)}`` (see :func:`parse_variants`), run with the base
         algorithm's overrides plus their own, and the seeds ``seeds[name]`` (default: the base algorithm's)
+    :param checkpoint_freq: environment steps between a run's exact checkpoints (0: none)
     :return: the runs
     :raises GridError: two runs would share a run folder (a seed, algorithm or env given twice)
     """
@@ -365,6 +370,7 @@ def build_grid(
             tensorboard=tensorboard,
             device=device,
             variant=variant,
+            checkpoint_freq=checkpoint_freq,
         )
         for env in envs
         for algo, variant, overrides, cell_seeds in cells

@@ -29,10 +29,12 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from sb3_meso.experiments.store import LOG_FILE, ResultsStore, env_folder
+from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, ResultsStore, env_folder
 
 # Set to "ALGO/ENV/SEED" to make that run raise (tests of the crash path without a broken env).
 FAIL_ENV_VAR = "SB3_MESO_COMPARE_FAIL"
+# ``<run name>@<step>``: that run's process kills itself with SIGKILL at that environment step (the tests' kill)
+KILL_ENV_VAR = "SB3_MESO_COMPARE_KILL"
 # A dask worker runs in a temporary folder named <prefix><pid>@<host>@...: a folder left by a killed worker is
 # recognised, and removed, from its name
 RUN_TMP_PREFIX = "sb3_meso_run_"
@@ -62,6 +64,8 @@ class RunSpec:
     :param device: torch device
     :param variant: the name the run goes by in the results folder and the report (default: ``algo``): a variant of
         an algorithm with its own hyperparameters, e.g. ``meso-pathwise``
+    :param checkpoint_freq: environment steps between the run's exact checkpoints (``checkpoints/`` in its staging
+        folder; 0: none); a run that was stopped resumes from its latest one (``sb3_meso.checkpoint``)
     """
 
     algo: str
@@ -76,6 +80,7 @@ class RunSpec:
     tensorboard: bool = False
     device: str = "auto"
     variant: str = ""
+    checkpoint_freq: int = 0
 
     @property
     def label(self) -> str:
@@ -147,10 +152,14 @@ def _experiment_manager(spec: RunSpec, out_dir: Path) -> Any:
 
 
 def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
-    """Train one run into ``out_dir`` with the zoo's ExperimentManager; return the hyperparameters used."""
+    """
+    Train one run into ``out_dir`` with the zoo's ExperimentManager, from its latest exact checkpoint there if it
+    has one; return the hyperparameters used, and the resume when there was one.
+    """
     import torch as th
 
     from sb3_meso.callbacks import PaperMetricsCallback
+    from sb3_meso.checkpoint import ExactCheckpointCallback, checkpoint_dirs, load_checkpoint
 
     th.set_num_threads(spec.n_threads)
     if os.environ.get(FAIL_ENV_VAR) == spec.name:
@@ -160,22 +169,67 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     result = exp_manager.setup_experiment()
     assert result is not None
     model, saved_hyperparams = result
-    callback = PaperMetricsCallback(
+    metrics = PaperMetricsCallback(
         exp_manager.create_envs(1, eval_env=True),
         eval_freq=spec.eval_freq,
         n_eval_episodes=spec.n_eval_episodes,
         results_dir=out_dir,
         verbose=1,
     )
-    exp_manager.callbacks.append(callback)
-    exp_manager.learn(model)
+    exp_manager.callbacks.append(metrics)
+    name, _, kill_step = os.environ.get(KILL_ENV_VAR, "").partition("@")
+    if name == spec.name:
+        exp_manager.callbacks.append(_kill_at(int(kill_step)))
+    info: dict[str, Any] = {}
+    checkpoint_path = out_dir / CHECKPOINTS_DIR
+    if spec.checkpoint_freq > 0 and checkpoint_dirs(checkpoint_path):
+        # The env the zoo just built, and a fresh metrics callback: the checkpoint puts both in the run's state
+        model, checkpoints = load_checkpoint(checkpoint_path, type(model), model.get_env(), callbacks_with_state=[metrics])
+        checkpoints.checkpoint_freq = spec.checkpoint_freq
+        info["resumed"] = {
+            "at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "from_step": int(model.num_timesteps),
+        }
+        print(f"resuming from the exact checkpoint at step {model.num_timesteps}")
+        exp_manager.callbacks.append(checkpoints)
+        _learn_rest(exp_manager, model)
+    else:
+        if spec.checkpoint_freq > 0:
+            exp_manager.callbacks.append(ExactCheckpointCallback(checkpoint_path, spec.checkpoint_freq, [metrics]))
+        exp_manager.learn(model)
     # ExperimentManager.learn swallows KeyboardInterrupt: an interrupted run must not count as finished.
     if model.num_timesteps < exp_manager.n_timesteps:
         raise KeyboardInterrupt(f"training stopped at {model.num_timesteps} of {exp_manager.n_timesteps} steps")
     if spec.save_model:
         exp_manager.save_trained_model(model)
-    callback.eval_env.close()
-    return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams)}
+    metrics.eval_env.close()
+    # The checkpoints served their purpose; a finished run's folder holds its results only
+    shutil.rmtree(checkpoint_path, ignore_errors=True)
+    return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), **info}
+
+
+def _kill_at(step: int) -> Any:
+    """A callback that SIGKILLs the run's process at an environment step (``KILL_ENV_VAR``, for the tests)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class KillAt(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= step:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return True
+
+    return KillAt()
+
+
+def _learn_rest(exp_manager: Any, model: Any) -> None:
+    """``ExperimentManager.learn`` for a resumed model: the steps left to its budget, without resetting its counters."""
+    try:
+        model.learn(model._total_timesteps - model.num_timesteps, callback=exp_manager.callbacks, reset_num_timesteps=False)
+    except KeyboardInterrupt:
+        pass  # as the zoo does: the budget check after this says the run stopped early
+    finally:
+        exp_manager.callbacks[0].on_training_end()
+        model.env.close()
 
 
 def zoo_hyperparams(spec: RunSpec) -> dict[str, Any] | None:

@@ -41,6 +41,8 @@ RUN_FILE = "run.json"
 PARTIAL_SUFFIX = ".partial"
 LOCK_FILE = ".sb3-meso.lock"
 LOG_FILE = "log.txt"
+# A run's exact checkpoints, in its staging folder while it runs (sb3_meso.checkpoint); a finished run has none
+CHECKPOINTS_DIR = "checkpoints"
 # The files whose integrity each run records (the ones the report reads)
 RECORDED_FILES = (EVALUATIONS_FILE, ACTION_DIFFS_FILE)
 # What run.json records about the circumstances of one run rather than about its experiment (dotted: a key of a
@@ -68,6 +70,9 @@ PER_RUN_KEYS = frozenset(
         "versions.python",
         "versions.torch",
         "versions.numpy",
+        # exact checkpoints change no number: how often a run took them, and whether it was resumed from one
+        "checkpoint_freq",
+        "resumed",
     }
 )
 # Settings that run.json did not record before they existed, with the value such runs had: a run written then is
@@ -370,12 +375,31 @@ class ResultsStore:
     # --- writing (under the lock) -----------------------------------------------------------------------
 
     def begin(self, env_id: str, algo: str, seed: int) -> Path:
-        """Empty the run's staging folder (a crashed attempt's leftovers) and return it, created."""
+        """
+        Empty the run's staging folder (a crashed attempt's leftovers) and return it, created. The exact checkpoints
+        of a stopped attempt, left in the staging folder by a kill of ``compare`` or in the run's failure record by
+        a kill of the run, move into it first, so that the run resumes from them.
+        """
+        from sb3_meso.checkpoint import checkpoint_dirs
+
         self.check_writable(env_id, algo, seed)
         staging = self.staging_dir(env_id, algo, seed)
+        failed = self.run_dir(env_id, algo, seed)
+        # Parked beside the staging folder while it is emptied (a hidden name: no run of the layout); a kill
+        # between the moves leaves them there, and the next attempt takes them from there
+        parked = staging.with_name(f".{staging.name}.{CHECKPOINTS_DIR}")
+        sources = [parked, staging / CHECKPOINTS_DIR, failed / CHECKPOINTS_DIR]
+        kept = next((source for source in sources if checkpoint_dirs(source)), None)
+        if kept != parked:
+            if parked.exists():
+                shutil.rmtree(parked)
+            if kept is not None:
+                os.replace(kept, parked)
         if staging.exists():
             shutil.rmtree(staging)
         staging.mkdir(parents=True)
+        if kept is not None:
+            os.replace(parked, staging / CHECKPOINTS_DIR)
         return staging
 
     def discard_staging(self, env_id: str, algo: str, seed: int) -> None:
