@@ -47,8 +47,14 @@ VARIANTS: dict[str, tuple[type[OffPolicyAlgorithm], dict[str, Any]]] = {
     "MeSOCrossQ (eager)": (MeSOCrossQ, {}),
 }
 DEFAULT_LAYERS = "each algorithm's default (SAC, TQC: 256 256; CrossQ: actor 256 256, critics 1024 1024)"
-# What runs without --variants: SAC and MeSO's step
-DEFAULT_VARIANTS = [name for name, (algo_class, _) in VARIANTS.items() if algo_class in (SAC, MeSO)]
+# bf16 products need AMX or AVX-512-BF16; elsewhere the bf16 variant cannot run (MeSO refuses bf16_matmul=True)
+BF16_SUPPORTED = th.ops.mkldnn._is_mkldnn_bf16_supported()
+# What runs without --variants: SAC and MeSO's step (the bf16 one where this CPU has bf16 instructions)
+DEFAULT_VARIANTS = [
+    name
+    for name, (algo_class, kwargs) in VARIANTS.items()
+    if algo_class in (SAC, MeSO) and (BF16_SUPPORTED or not kwargs.get("bf16_matmul"))
+]
 
 
 def cpu_name() -> str:
@@ -202,6 +208,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{args.rounds} rounds x {args.steps} steps after {args.warmup} warm-up steps; "
         f"median {args.clock}-clock ms per gradient step; hidden layers {args.net_arch or DEFAULT_LAYERS}"
     )
+    if not BF16_SUPPORTED:
+        print("this CPU has no bf16 matrix instructions (AMX or AVX-512-BF16): the bf16 variant is left out")
     print(
         f"ratio: ms/step over {args.variants[0]}'s in the same run; first step s: the first train(1) call, "
         "which includes torch.compile's compilation for the compiled variants"

@@ -456,7 +456,7 @@ def raising_schedule(progress_remaining):
         (lambda p: float("nan"), "returned nan"),
         (lambda p: p - 0.5, "returned -0.5 at progress_remaining=0.0"),
         (raising_schedule, "raised RuntimeError: schedule bug at progress_remaining=1.0"),
-        (lambda p: "high", "`alpha_prime_schedule` raised ValueError"),
+        (lambda p: "high", "`alpha_prime_schedule` returned 'high' at progress_remaining=1.0; it must return a finite"),
     ],
 )
 def test_bad_alpha_prime_schedule_fails_at_construction(schedule, message):
