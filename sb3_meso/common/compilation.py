@@ -42,32 +42,6 @@ def compile_requested(compile_update: bool | None, device: th.device) -> bool:
     return compile_update
 
 
-def _save_forward_values_partitioner() -> Any:
-    """
-    AOTAutograd's default partitioner, as an inductor custom partitioner: the backward pass reads the values the
-    forward pass computed.
-
-    Inductor's own (min-cut) partitioner saves the 1-byte ReLU masks of the frozen critic in the actor loss
-    instead of its activations, and inductor's CPU kernels write 1-byte tensors slowly: a ``(2, 256, 256)`` mask
-    took 1.9 ms compiled against 0.09 ms eager here (torch 2.13, AVX-512), which made the compiled step slower
-    than the eager one.
-    """
-    from functorch.compile import default_partition
-    from torch._inductor.custom_graph_pass import CustomPartitionerFn
-
-    class SaveForwardValues(CustomPartitionerFn):
-        def __call__(
-            self, gm: th.fx.GraphModule, joint_inputs: Any, **kwargs: Any
-        ) -> tuple[th.fx.GraphModule, th.fx.GraphModule]:
-            kwargs.pop("compiler", None)
-            return default_partition(gm, joint_inputs, **kwargs)
-
-        def uuid(self) -> str:
-            return "sb3_meso.SaveForwardValues"
-
-    return SaveForwardValues()
-
-
 def compile_loss(loss: Callable[..., Any], device: th.device) -> Callable[..., Any]:
     """
     ``loss`` through ``torch.compile``: fixed shapes (the batch size does not change), and on CUDA the
@@ -81,7 +55,9 @@ def compile_loss(loss: Callable[..., Any], device: th.device) -> Callable[..., A
     try:
         if device.type == "cuda":
             return th.compile(loss, dynamic=False, mode="reduce-overhead")
-        return th.compile(loss, dynamic=False, options={"custom_partitioner_fn": _save_forward_values_partitioner()})
+        from sb3_meso.common.partitioner import SaveForwardValues
+
+        return th.compile(loss, dynamic=False, options={"custom_partitioner_fn": SaveForwardValues()})
     finally:
         th.distributions.Distribution.set_default_validate_args(validate_args)
 
