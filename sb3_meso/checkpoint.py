@@ -435,8 +435,8 @@ class ExactCheckpointCallback(BaseCallback):
             # The rows from the previous position to the current one, included: a memory-optimised buffer writes
             # the next observation into the row at ``pos``
             rows = (self._saved_pos + np.arange(added + 1)) % size
-        sequence = int(self._chunks[-1]["name"].split("_")[1].split(".")[0]) + 1 if self._chunks else self.model.num_timesteps
-        path = chunks_dir / f"chunk_{sequence:012d}.npz"
+        # Named by the checkpoint's step, which no other checkpoint of the run has
+        path = chunks_dir / f"chunk_{self.model.num_timesteps:012d}.npz"
         _write_durably(path, _buffer_chunk(buffer, rows))
         self._chunks.append({"name": path.name, "rows": len(rows), **_file_record(path)})
         self._saved_pos = buffer.pos
