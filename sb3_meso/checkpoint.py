@@ -26,6 +26,8 @@ envs), and :func:`resume` refuses a checkpoint that does not match.
 
 from __future__ import annotations
 
+import contextlib
+import datetime
 import hashlib
 import io
 import json
@@ -45,11 +47,16 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
 MANIFEST_FILE = "manifest.json"
 MODEL_FILE = "model.zip"
 STATE_FILE = "state.pkl"
 CHUNKS_DIR = "replay_buffer"
+# Beside the checkpoints: every resume of the run so far, and the last step the run is known to have reached
+RESUMES_FILE = "resumes.json"
+REACHED_FILE = "reached"
+# Environment steps between two writes of REACHED_FILE: a resume counts the steps run again to this precision
+REACHED_EVERY = 100
 _PREFIX = "checkpoint_"
 _STAGING_SUFFIX = ".staging"
 
@@ -121,10 +128,11 @@ def _versions() -> dict[str, str]:
     import gymnasium
     import stable_baselines3
 
-    from sb3_meso.version import __version__
+    from sb3_meso.version import __version__, training_code_digest
 
     return {
         "sb3_meso": __version__,
+        "sb3_meso_training_code": training_code_digest(),
         "stable_baselines3": stable_baselines3.__version__,
         "torch": th.__version__,
         "gymnasium": gymnasium.__version__,
@@ -337,8 +345,17 @@ class ExactCheckpointCallback(BaseCallback):
         self._saved_pos = 0
         # What resume() hands over for the first rollout: the logger's unwritten values, the action noise
         self._pending_restore: dict[str, Any] | None = None
+        #: Every resume of the run so far (``at``, ``from_step``, ``steps_run_again``, ``exact``,
+        #: ``versions_changed``), oldest first; kept in ``resumes.json`` beside the checkpoints
+        self.resumes: list[dict[str, Any]] = []
 
     def _on_training_start(self) -> None:
+        if self._saved_timesteps is None and checkpoint_dirs(self.save_path):
+            # A new run would replace them with its own: the run they belong to could no longer be resumed
+            raise CheckpointError(
+                f"{self.save_path} holds the checkpoints of another run: continue that run with resume() or "
+                "load_checkpoint(), or give this one another folder"
+            )
         if self._pending_restore is not None:
             logger_values = self._pending_restore["logger"]
             self.model.logger.name_to_value.update(logger_values["values"])
@@ -354,6 +371,9 @@ class ExactCheckpointCallback(BaseCallback):
             self.save()
 
     def _on_step(self) -> bool:
+        # Where the run got to, for the next resume to say how many steps it runs again (a kill leaves no other trace)
+        if self.num_timesteps % REACHED_EVERY < self.model.n_envs and self.save_path.is_dir():
+            (self.save_path / REACHED_FILE).write_text(str(self.num_timesteps))
         return True
 
     def _on_training_end(self) -> None:
@@ -363,7 +383,27 @@ class ExactCheckpointCallback(BaseCallback):
             self.save()
 
     def save(self) -> Path:
-        """Write a checkpoint of the run now (at a rollout start), then remove the previous one."""
+        """
+        Write a checkpoint of the run now (at a rollout start), then remove the previous one.
+
+        :raise CheckpointError: the checkpoint could not be written (a full disk, say); the previous one is intact
+        """
+        chain = (list(self._chunks), self._saved_pos)
+        try:
+            return self._save()
+        except OSError as error:
+            self._chunks, self._saved_pos = chain
+            for leftover in [*self.save_path.glob(f"*{_STAGING_SUFFIX}"), *self.save_path.glob(f"*/*{_STAGING_SUFFIX}")]:
+                with contextlib.suppress(OSError):
+                    shutil.rmtree(leftover) if leftover.is_dir() else leftover.unlink()
+            previous = checkpoint_dirs(self.save_path)
+            kept = f"the previous checkpoint ({previous[-1]}) is intact" if previous else "there is no earlier checkpoint"
+            raise CheckpointError(
+                f"could not write the checkpoint at step {self.num_timesteps} into {self.save_path} "
+                f"({type(error).__name__}: {error}); {kept}"
+            ) from error
+
+    def _save(self) -> Path:
         model = self.model
         self.save_path.mkdir(parents=True, exist_ok=True)
         chunks_dir = self.save_path / CHUNKS_DIR
@@ -399,6 +439,7 @@ class ExactCheckpointCallback(BaseCallback):
             "format": CHECKPOINT_FORMAT,
             "num_timesteps": model.num_timesteps,
             "total_timesteps": model._total_timesteps,
+            "checkpoint_freq": self.checkpoint_freq,
             "identity": _identity(model),
             "files": {name: _file_record(staging / name) for name in (MODEL_FILE, STATE_FILE)},
             "replay_buffer": buffer_meta or {"chunks": []},
@@ -459,12 +500,13 @@ def load_checkpoint(
     :param save_path: the checkpoint folder that :class:`ExactCheckpointCallback` writes
     :param algorithm_class: the model's class (``MeSO``, ``SAC``, ...)
     :param env: a fresh VecEnv built as the run's
-    :param allow_version_change: resume although a library version differs from the checkpoint's (the numbers
-        may then differ from an uninterrupted run)
+    :param allow_version_change: resume although the package's training code or a library version differs from
+        the checkpoint's (the numbers may then differ from an uninterrupted run; the resume is recorded as not exact)
     :param callbacks_with_state: fresh instances of the callbacks the run checkpointed the state of, in the same
         order (see :class:`ExactCheckpointCallback`); they continue from it
     :param load_kwargs: passed to ``algorithm_class.load``
-    :return: the model, and the checkpoint callback to pass to ``learn`` (it continues the same checkpoint chain)
+    :return: the model, and the checkpoint callback to pass to ``learn`` (it continues the same checkpoint chain, at
+        the run's ``checkpoint_freq`` unless it is set anew)
     :raise CheckpointError: no usable checkpoint, or one of another run or version
     """
     checkpoint = _latest_checkpoint(save_path)
@@ -476,12 +518,12 @@ def load_checkpoint(
     if env_ids != identity["env_ids"]:
         raise CheckpointError(f"{checkpoint} is a run on {identity['env_ids']}, not on the env given ({env_ids})")
     changed = {
-        name: (saved, _versions().get(name)) for name, saved in identity["versions"].items() if _versions().get(name) != saved
+        name: [saved, _versions().get(name)] for name, saved in identity["versions"].items() if _versions().get(name) != saved
     }
     if changed and not allow_version_change:
         raise CheckpointError(
-            f"{checkpoint} was written by other library versions ({changed}: checkpoint's, this process's); "
-            "pass allow_version_change=True to resume anyway"
+            f"{checkpoint} was written by other code or library versions ({changed}: checkpoint's, this process's); "
+            "pass allow_version_change=True to resume anyway (the run then records that it was not exact)"
         )
     # force_reset=False: the run goes on from its last observation, as uninterrupted (SB3's default resets the env)
     model = algorithm_class.load(checkpoint / MODEL_FILE, env=env, force_reset=False, **load_kwargs)
@@ -498,7 +540,7 @@ def load_checkpoint(
         )
     for stateful, callback_state in zip(callbacks_with_state, state["callbacks"], strict=True):
         stateful.restore_checkpoint_state(callback_state)
-    callback = ExactCheckpointCallback(save_path, 1, callbacks_with_state)
+    callback = ExactCheckpointCallback(save_path, manifest["checkpoint_freq"], callbacks_with_state)
     buffer_meta = manifest["replay_buffer"]
     buffer = getattr(model, "replay_buffer", None)
     if buffer is not None:
@@ -509,6 +551,7 @@ def load_checkpoint(
         callback._chunks = list(buffer_meta["chunks"])
         callback._saved_pos = buffer.pos
     callback._saved_timesteps = manifest["num_timesteps"]
+    callback.resumes = _record_resume(Path(save_path), manifest["num_timesteps"], changed)
     callback._pending_restore = {"logger": state["logger"], "action_noise": state["action_noise"]}
     set_envs_state(model.get_env(), state["envs"])
     # Last: nothing after this may draw a random number before learn() continues
@@ -516,11 +559,36 @@ def load_checkpoint(
     return model, callback
 
 
+def _record_resume(save_path: Path, from_step: int, versions_changed: dict[str, Any]) -> list[dict[str, Any]]:
+    """Add this resume to the run's ``resumes.json`` and return them all."""
+    resumes_path = save_path / RESUMES_FILE
+    try:
+        resumes = json.loads(resumes_path.read_text()) if resumes_path.exists() else []
+    except (OSError, ValueError) as error:
+        raise CheckpointError(f"{resumes_path} is unreadable ({type(error).__name__}: {error})") from error
+    try:
+        reached = int((save_path / REACHED_FILE).read_text())
+    except (OSError, ValueError):  # never written (a kill before step REACHED_EVERY), or torn by the kill
+        reached = from_step
+    resumes.append(
+        {
+            "at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "from_step": from_step,
+            # Work lost to the stop and done again from the checkpoint, to REACHED_EVERY steps; no number changes
+            "steps_run_again": max(0, reached - from_step),
+            "exact": not versions_changed,
+            "versions_changed": versions_changed,
+        }
+    )
+    _write_durably(resumes_path, json.dumps(resumes, indent=1).encode())
+    return resumes
+
+
 def resume(
     save_path: str | os.PathLike,
     algorithm_class: type[BaseAlgorithm],
     env: VecEnv,
-    checkpoint_freq: int,
+    checkpoint_freq: int | None = None,
     callback: MaybeCallback = None,
     allow_version_change: bool = False,
     learn_kwargs: dict[str, Any] | None = None,
@@ -530,7 +598,7 @@ def resume(
     Continue the run of the latest checkpoint under ``save_path`` to its original budget, checkpointing as before:
     the same numbers as the run would have given uninterrupted (see :func:`load_checkpoint` for the arguments).
 
-    :param checkpoint_freq: environment steps between the checkpoints written from here on
+    :param checkpoint_freq: environment steps between the checkpoints written from here on (default: the run's)
     :param callback: the run's other callbacks, built as for the first ``learn``; those with
         ``restore_checkpoint_state`` continue from their checkpointed state, in order
     :param learn_kwargs: other arguments of ``learn`` (``log_interval``, ``tb_log_name``, ...)
@@ -539,7 +607,8 @@ def resume(
     others = callback if isinstance(callback, list) else [] if callback is None else [callback]
     stateful = [other for other in others if hasattr(other, "restore_checkpoint_state")]
     model, checkpoints = load_checkpoint(save_path, algorithm_class, env, allow_version_change, stateful, **load_kwargs)
-    checkpoints.checkpoint_freq = checkpoint_freq
+    if checkpoint_freq is not None:
+        checkpoints.checkpoint_freq = checkpoint_freq
     callbacks = [checkpoints, *others]
     remaining = model._total_timesteps - model.num_timesteps
     return model.learn(remaining, callback=callbacks, reset_num_timesteps=False, **(learn_kwargs or {}))

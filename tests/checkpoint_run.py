@@ -59,7 +59,6 @@ def main() -> None:
     env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
     if checkpoint_dirs(args.save_path):
         model, checkpoints = load_checkpoint(args.save_path, MeSO, env)
-        checkpoints.checkpoint_freq = FREQ
         remaining, reset = model._total_timesteps - model.num_timesteps, False
     else:
         model, checkpoints = MeSO("MlpPolicy", env, **KWARGS), ExactCheckpointCallback(args.save_path, FREQ)

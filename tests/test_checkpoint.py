@@ -1,6 +1,8 @@
 """Exact checkpoints: a run stopped and resumed ends with the numbers of the same run uninterrupted."""
 
 import copy
+import errno
+import json
 import signal
 import subprocess
 import sys
@@ -18,8 +20,16 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
 from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
+from sb3_meso import checkpoint as checkpoint_module
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE, PaperMetricsCallback
-from sb3_meso.checkpoint import CheckpointError, ExactCheckpointCallback, checkpoint_dirs, load_checkpoint, resume
+from sb3_meso.checkpoint import (
+    RESUMES_FILE,
+    CheckpointError,
+    ExactCheckpointCallback,
+    checkpoint_dirs,
+    load_checkpoint,
+    resume,
+)
 
 OFF_POLICY = dict(learning_starts=50, batch_size=32, policy_kwargs=dict(net_arch=[16, 16]), seed=0)
 CASES = {
@@ -87,6 +97,13 @@ def interrupted(case: str, env_id: str, tmp_path, crashes: list[int], total: int
         else:
             model.learn(remaining, callback=callbacks, reset_num_timesteps=False)
         logged.append(model.logger.history)
+    # Each resume is recorded, with the steps the stopped attempt had run past its checkpoint (to 100 steps)
+    # (off-policy: a checkpoint every FREQ steps; PPO: at the first rollout boundary after each multiple of FREQ)
+    rollout = getattr(model, "n_steps", 1)
+    for entry, crash in zip(checkpoints.resumes, crashes, strict=True):
+        assert crash - FREQ - rollout < entry["from_step"] <= crash
+        assert entry["steps_run_again"] == max(0, 100 * (crash // 100) - entry["from_step"])
+    assert all(entry["exact"] for entry in checkpoints.resumes)
     return model, logged
 
 
@@ -241,3 +258,52 @@ def test_the_paper_measures_continue_as_uninterrupted(tmp_path):
     # The rows from before the checkpoint are the killed run's, wall times included
     kept = pd.read_csv(out / EVALUATIONS_FILE)[:3]
     pd.testing.assert_frame_equal(kept, killed_rows[:3])
+
+
+def test_a_checkpoint_of_other_code_is_refused_unless_allowed(tmp_path, monkeypatch):
+    full = uninterrupted("meso", "Pendulum-v1", tmp_path)
+    model = new_model("meso", "Pendulum-v1")
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
+    versions = checkpoint_module._versions()
+    other = {**versions, "sb3_meso_training_code": "0123456789abcdef"}
+    monkeypatch.setattr(checkpoint_module, "_versions", lambda: other)
+    with pytest.raises(CheckpointError, match=r"other code or library versions.*sb3_meso_training_code"):
+        load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"))
+    resumed = resume(tmp_path / "run", MeSO, new_env("Pendulum-v1"), FREQ, allow_version_change=True)
+    # The code did not really change, so the numbers are the same; the record says the resume was not exact
+    assert_same_run(full, resumed)
+    (entry,) = json.loads((tmp_path / "run" / RESUMES_FILE).read_text())
+    assert not entry["exact"]
+    assert entry["versions_changed"] == {"sb3_meso_training_code": [versions["sb3_meso_training_code"], "0123456789abcdef"]}
+
+
+def test_a_full_disk_while_checkpointing_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    full = uninterrupted("meso", "Pendulum-v1", tmp_path)
+    write = checkpoint_module._write_durably
+    state_writes = {"n": 0}
+
+    def disk_full_at_the_third_state(path, data):
+        if path.name == checkpoint_module.STATE_FILE:
+            state_writes["n"] += 1
+            if state_writes["n"] == 3:
+                raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        write(path, data)
+
+    monkeypatch.setattr(checkpoint_module, "_write_durably", disk_full_at_the_third_state)
+    model = new_model("meso", "Pendulum-v1")
+    with pytest.raises(CheckpointError, match=r"at step 200 .*No space left on device.*checkpoint_100\) is intact"):
+        model.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
+    monkeypatch.undo()
+    assert [path.name for path in checkpoint_dirs(tmp_path / "run")] == ["checkpoint_100"]
+    assert not list((tmp_path / "run").glob("**/*.staging"))
+    assert_same_run(full, resume(tmp_path / "run", MeSO, new_env("Pendulum-v1"), FREQ))
+
+
+def test_a_new_run_does_not_overwrite_the_checkpoints_of_another(tmp_path):
+    model = new_model("meso", "Pendulum-v1")
+    model.learn(150, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
+    before = {path: path.read_bytes() for path in (tmp_path / "run").rglob("*") if path.is_file()}
+    with pytest.raises(CheckpointError, match="holds the checkpoints of another run"):
+        new_model("meso", "Pendulum-v1").learn(150, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
+    assert {path: path.read_bytes() for path in (tmp_path / "run").rglob("*") if path.is_file()} == before

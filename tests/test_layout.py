@@ -1,6 +1,7 @@
 """The package's layout: which module may import which, and each module importable on its own."""
 
 import ast
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -8,6 +9,7 @@ from pathlib import Path
 import pytest
 
 import sb3_meso
+from sb3_meso.version import training_code_digest
 
 PACKAGE_DIR = Path(sb3_meso.__file__).parent
 
@@ -138,3 +140,23 @@ def test_import_loads_no_compiler():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.split("\n")[:2] == ["[]", "False"]
+
+
+def test_the_training_code_digest_follows_the_training_code_only(tmp_path):
+    """A change to an algorithm changes the digest that run.json and checkpoints record; one to the report does not."""
+    package = tmp_path / "sb3_meso"
+    shutil.copytree(Path(sb3_meso.__file__).parent, package, ignore=shutil.ignore_patterns("__pycache__"))
+
+    def digest() -> str:
+        code = "from sb3_meso.version import training_code_digest; print(training_code_digest())"
+        run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
+        return run.stdout.strip()
+
+    original = digest()
+    assert original == training_code_digest()
+    with open(package / "experiments" / "report.py", "a") as file:
+        file.write("\n# a change to how results are read\n")
+    assert digest() == original
+    with open(package / "meso" / "meso.py", "a") as file:
+        file.write("\n# a change to the algorithm\n")
+    assert digest() != original

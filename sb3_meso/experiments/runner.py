@@ -114,10 +114,12 @@ def _versions() -> dict[str, str]:
     import torch
 
     import sb3_meso
+    from sb3_meso.version import training_code_digest
 
     return {
         "python": platform.python_version(),
         "sb3_meso": sb3_meso.__version__,
+        "sb3_meso_training_code": training_code_digest(),
         "stable_baselines3": stable_baselines3.__version__,
         "rl_zoo3": rl_zoo3.__version__,
         "gymnasium": gymnasium.__version__,
@@ -159,7 +161,7 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     import torch as th
 
     from sb3_meso.callbacks import PaperMetricsCallback
-    from sb3_meso.checkpoint import ExactCheckpointCallback, checkpoint_dirs, load_checkpoint
+    from sb3_meso.checkpoint import CheckpointError, ExactCheckpointCallback, checkpoint_dirs, load_checkpoint
 
     th.set_num_threads(spec.n_threads)
     if os.environ.get(FAIL_ENV_VAR) == spec.name:
@@ -182,17 +184,22 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         exp_manager.callbacks.append(_kill_at(int(kill_step)))
     info: dict[str, Any] = {}
     checkpoint_path = out_dir / CHECKPOINTS_DIR
+    checkpoints = None
     if spec.checkpoint_freq > 0 and checkpoint_dirs(checkpoint_path):
-        # The env the zoo just built, and a fresh metrics callback: the checkpoint puts both in the run's state
-        model, checkpoints = load_checkpoint(checkpoint_path, type(model), model.get_env(), callbacks_with_state=[metrics])
+        try:
+            # The env the zoo just built, and a fresh metrics callback: the checkpoint puts both in the run's state
+            model, checkpoints = load_checkpoint(checkpoint_path, type(model), model.get_env(), callbacks_with_state=[metrics])
+        except CheckpointError as error:
+            # Damaged, or written by other code: the run starts over, and says why
+            print(f"not resuming: {error}; the run starts from step 0")
+            info["checkpoint_refused"] = str(error)
+            shutil.rmtree(checkpoint_path)
+    if checkpoints is not None:
         checkpoints.checkpoint_freq = spec.checkpoint_freq
-        info["resumed"] = {
-            "at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "from_step": int(model.num_timesteps),
-        }
         print(f"resuming from the exact checkpoint at step {model.num_timesteps}")
         exp_manager.callbacks.append(checkpoints)
         _learn_rest(exp_manager, model)
+        info["resumed"] = checkpoints.resumes
     else:
         if spec.checkpoint_freq > 0:
             exp_manager.callbacks.append(ExactCheckpointCallback(checkpoint_path, spec.checkpoint_freq, [metrics]))

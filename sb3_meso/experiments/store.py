@@ -73,6 +73,7 @@ PER_RUN_KEYS = frozenset(
         # exact checkpoints change no number: how often a run took them, and whether it was resumed from one
         "checkpoint_freq",
         "resumed",
+        "checkpoint_refused",
     }
 )
 # Settings that run.json did not record before they existed, with the value such runs had: a run written then is
