@@ -44,6 +44,7 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import StateDependentNoiseDistribution
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
@@ -151,18 +152,51 @@ def _identity(model: BaseAlgorithm) -> dict[str, Any]:
 
 
 def _rng_states() -> dict[str, Any]:
-    states: dict[str, Any] = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": th.get_rng_state()}
-    if th.cuda.is_available():
-        states["torch_cuda"] = th.cuda.get_rng_state_all()
-    return states
+    return {"python": random.getstate(), "numpy": np.random.get_state(), **_torch_rng_states()}
 
 
 def _set_rng_states(states: dict[str, Any]) -> None:
-    random.setstate(states["python"])
-    np.random.set_state(states["numpy"])
+    if "python" in states:
+        random.setstate(states["python"])
+        np.random.set_state(states["numpy"])
     th.set_rng_state(states["torch"])
     if "torch_cuda" in states and th.cuda.is_available():
         th.cuda.set_rng_state_all(states["torch_cuda"])
+
+
+# --- gSDE ---------------------------------------------------------------------------------------------------------
+
+
+def _noise_owner(model: BaseAlgorithm) -> Any:
+    """What ``collect_rollouts`` calls ``reset_noise`` on (off-policy: the actor; on-policy: the policy), if gSDE."""
+    owner = getattr(model, "actor", None) or model.policy
+    return owner if getattr(model, "use_sde", False) else None
+
+
+def _record_draws(model: BaseAlgorithm) -> None:
+    """
+    Keep torch's generator states from just before each gSDE draw of the exploration matrices, on the distribution:
+    the draw at a rollout's start comes before the checkpoint, so a resume makes it again from the state before it.
+    """
+    owner = _noise_owner(model)
+    distribution = getattr(owner, "action_dist", None)
+    if not isinstance(distribution, StateDependentNoiseDistribution) or hasattr(distribution, "rng_before_draw"):
+        return
+    sample_weights = distribution.sample_weights
+
+    def sample_weights_recorded(log_std: th.Tensor, batch_size: int = 1) -> None:
+        distribution.rng_before_draw = _torch_rng_states()
+        sample_weights(log_std, batch_size)
+
+    distribution.rng_before_draw = None
+    distribution.sample_weights = sample_weights_recorded
+
+
+def _torch_rng_states() -> dict[str, Any]:
+    states = {"torch": th.get_rng_state()}
+    if th.cuda.is_available():
+        states["torch_cuda"] = th.cuda.get_rng_state_all()
+    return states
 
 
 # --- environments -------------------------------------------------------------------------------------------------
@@ -345,11 +379,14 @@ class ExactCheckpointCallback(BaseCallback):
         self._saved_pos = 0
         # What resume() hands over for the first rollout: the logger's unwritten values, the action noise
         self._pending_restore: dict[str, Any] | None = None
+        # For a resumed gSDE run: torch's generators before the checkpointed rollout's draw, and all at the checkpoint
+        self._pending_draw: tuple[dict[str, Any], dict[str, Any]] | None = None
         #: Every resume of the run so far (``at``, ``from_step``, ``steps_run_again``, ``exact``,
         #: ``versions_changed``), oldest first; kept in ``resumes.json`` beside the checkpoints
         self.resumes: list[dict[str, Any]] = []
 
     def _on_training_start(self) -> None:
+        _record_draws(self.model)
         if self._saved_timesteps is None and checkpoint_dirs(self.save_path):
             # A new run would replace them with its own: the run they belong to could no longer be resumed
             raise CheckpointError(
@@ -366,6 +403,14 @@ class ExactCheckpointCallback(BaseCallback):
             self._pending_restore = None
 
     def _on_rollout_start(self) -> None:
+        if self._pending_draw is not None:
+            # The resumed rollout drew its gSDE matrices from the generators as load left them; the run drew them
+            # from the state before its draw: draw again from there, then every generator is as at the checkpoint
+            rng_before_draw, rng = self._pending_draw
+            self._pending_draw = None
+            _set_rng_states(rng_before_draw)
+            _noise_owner(self.model).reset_noise(self.model.get_env().num_envs)
+            _set_rng_states(rng)
         freq = self.checkpoint_freq
         if self._saved_timesteps is None or self.num_timesteps // freq > self._saved_timesteps // freq:
             self.save()
@@ -427,6 +472,7 @@ class ExactCheckpointCallback(BaseCallback):
             "rng": _rng_states(),
             "envs": envs_state(model.get_env()),
             "action_noise": model.action_noise,
+            "rng_before_draw": getattr(getattr(_noise_owner(model), "action_dist", None), "rng_before_draw", None),
             "callbacks": [callback.checkpoint_state() for callback in self.callbacks_with_state],
             "logger": {
                 "values": dict(logger.name_to_value),
@@ -553,6 +599,8 @@ def load_checkpoint(
     callback._saved_timesteps = manifest["num_timesteps"]
     callback.resumes = _record_resume(Path(save_path), manifest["num_timesteps"], changed)
     callback._pending_restore = {"logger": state["logger"], "action_noise": state["action_noise"]}
+    if state["rng_before_draw"] is not None:
+        callback._pending_draw = (state["rng_before_draw"], state["rng"])
     set_envs_state(model.get_env(), state["envs"])
     # Last: nothing after this may draw a random number before learn() continues
     _set_rng_states(state["rng"])

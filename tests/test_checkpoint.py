@@ -141,8 +141,10 @@ def test_killed_twice_and_resumed_equals_uninterrupted_pendulum(case, tmp_path):
     assert_same_log_tail(full.logger.history, logged[-1])
 
 
-@pytest.mark.parametrize("case", ["meso", "sac"])
-def test_killed_and_resumed_equals_uninterrupted_hopper(case, tmp_path):
+@pytest.mark.parametrize(
+    "case", [case if case in ("meso", "sac") else pytest.param(case, marks=pytest.mark.slow) for case in CASES]
+)
+def test_killed_three_times_and_resumed_equals_uninterrupted_hopper(case, tmp_path):
     full = uninterrupted(case, "Hopper-v5", tmp_path)
     resumed, logged = interrupted(case, "Hopper-v5", tmp_path, crashes=[120, 260, 330])
     assert_same_run(full, resumed)
@@ -155,6 +157,16 @@ def test_ornstein_uhlenbeck_noise_continues_its_process(tmp_path):
     noise = dict(action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), 0.3 * np.ones(1)))
     resumed, _ = interrupted("td3", "Pendulum-v1", tmp_path, crashes=[230], **noise)
     assert_same_run(full, resumed)
+
+
+@pytest.mark.parametrize("case", ["ppo", "sac", "meso"])
+def test_a_gsde_run_resumes_exactly(case, tmp_path):
+    # The exploration matrices are drawn at a rollout's start, before its checkpoint: the resume draws them again
+    gsde = dict(use_sde=True, sde_sample_freq=4)
+    full = uninterrupted(case, "Pendulum-v1", tmp_path, **gsde)
+    resumed, logged = interrupted(case, "Pendulum-v1", tmp_path, crashes=[170, 290], **gsde)
+    assert_same_run(full, resumed)
+    assert_same_log_tail(full.logger.history, logged[-1])
 
 
 def test_resume_continues_to_the_original_budget(tmp_path):

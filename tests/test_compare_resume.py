@@ -81,3 +81,85 @@ def test_a_damaged_checkpoint_is_refused_and_the_run_starts_over(tmp_path, monke
     assert "not resuming" in (results / RUN / LOG_FILE).read_text()
     full = tmp_path / "uninterrupted" / RUN
     pd.testing.assert_frame_equal(evaluations(results / RUN), evaluations(full))
+
+
+@pytest.mark.timeout(600)
+def test_a_killed_dask_worker_s_run_resumes_on_the_next_worker(tmp_path):
+    pytest.importorskip("distributed")
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from sb3_meso.experiments.backends import DASK_CHECKPOINTS_DIR
+    from sb3_meso.experiments.runner import RUN_TMP_PREFIX
+
+    # The eager step: no compilation in each of the three processes
+    args = [*grid_args(tmp_path / "uninterrupted"), "meso:compile_update=False"]
+    args[args.index("400")] = "800"
+    compare.main(args)
+    results, tmp = tmp_path / "dask", tmp_path / "tmp"
+    tmp.mkdir()
+    args[args.index(str(tmp_path / "uninterrupted"))] = str(results)
+    with open(tmp_path / "compare.out", "w") as out:
+        parent = subprocess.Popen(
+            [sys.executable, "-m", "sb3_meso.experiments.compare", *args, "--backend", "dask"],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "TMPDIR": str(tmp)},
+        )
+    try:
+        checkpoints = results / DASK_CHECKPOINTS_DIR / RUN
+        deadline = time.monotonic() + 300
+        while not any(int(path.name.split("_")[1]) >= 300 for path in checkpoint_dirs(checkpoints)):
+            assert time.monotonic() < deadline and parent.poll() is None, "no checkpoint past step 0 in time"
+            time.sleep(0.2)
+        (worker_folder,) = tmp.glob(f"{RUN_TMP_PREFIX}*")
+        os.kill(int(worker_folder.name.removeprefix(RUN_TMP_PREFIX).split("@")[0]), signal.SIGKILL)
+        assert parent.wait(timeout=400) == 0, (tmp_path / "compare.out").read_text()
+    finally:
+        parent.kill()
+    info = json.loads((results / RUN / RUN_FILE).read_text())
+    assert info["status"] == "ok" and len(info["resumed"]) == 1 and info["resumed"][0]["from_step"] >= 300
+    pd.testing.assert_frame_equal(evaluations(results / RUN), evaluations(tmp_path / "uninterrupted" / RUN))
+    full = tmp_path / "uninterrupted" / RUN / ACTION_DIFFS_FILE
+    assert (results / RUN / ACTION_DIFFS_FILE).read_bytes() == full.read_bytes()
+    # The finished run's checkpoints are gone from the shared folder
+    assert not checkpoints.exists()
+
+
+FAMILY = ["meso", "meso_tqc", "meso_crossq", "sac", "td3", "ppo"]
+
+
+def family_args(results) -> list[str]:
+    """Every algorithm the bar names, MeSO's eager step as a variant, on both envs: budgets of whole PPO rollouts."""
+    args = ["--algos", *FAMILY, "--variant", "meso-eager=meso:compile_update=False", "--envs", "Pendulum-v1"]
+    args += ["Hopper-v5", "--seeds", "0", "--n-timesteps", "512", "--eval-freq", "128", "--n-eval-episodes", "1"]
+    args += ["--checkpoint-freq", "128", "--n-workers", "2", "--no-save-models", "--results-dir", str(results)]
+    overrides = [f"{algo}:policy_kwargs=dict(net_arch=[32, 32])" for algo in FAMILY]
+    overrides += [f"{algo}:learning_starts=100" for algo in FAMILY if algo != "ppo"]
+    return [*args, "--hyperparams", *overrides, "ppo:n_steps=64", "ppo:batch_size=64", "ppo:n_epochs=2"]
+
+
+@pytest.mark.slow
+def test_every_algorithm_killed_three_times_through_compare_equals_uninterrupted(tmp_path, monkeypatch):
+    compare.main(family_args(tmp_path / "uninterrupted"))
+    store = ResultsStore(tmp_path / "uninterrupted")
+    assert len(list(store.runs())) == 14
+    results = tmp_path / "killed"
+    # Three kills per run, the second in the middle of a checkpoint write (the one after step 256)
+    for kill in ("@200", "@checkpoint2", "@450"):
+        runs = [f"{run.info['variant'] or run.info['algo']}/{run.info['env_id']}/0" for run in store.runs()]
+        monkeypatch.setenv(KILL_ENV_VAR, ",".join(run + kill for run in runs))
+        with pytest.raises(SystemExit):
+            compare.main(family_args(results))
+    monkeypatch.delenv(KILL_ENV_VAR)
+    compare.main(family_args(results))
+    for run in store.runs():
+        killed = results / run.path.relative_to(tmp_path / "uninterrupted")
+        info = json.loads((killed / RUN_FILE).read_text())
+        assert info["status"] == "ok" and len(info["resumed"]) == 3, killed
+        assert all(entry["exact"] for entry in info["resumed"])
+        pd.testing.assert_frame_equal(evaluations(killed), evaluations(run.path), obj=str(killed))
+        assert (killed / ACTION_DIFFS_FILE).read_bytes() == (run.path / ACTION_DIFFS_FILE).read_bytes(), killed

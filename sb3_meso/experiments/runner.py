@@ -33,7 +33,8 @@ from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, ResultsStore, 
 
 # Set to "ALGO/ENV/SEED" to make that run raise (tests of the crash path without a broken env).
 FAIL_ENV_VAR = "SB3_MESO_COMPARE_FAIL"
-# ``<run name>@<step>``: that run's process kills itself with SIGKILL at that environment step (the tests' kill)
+# ``<run name>@<step>``, or ``<run name>@checkpoint<K>``, several separated by commas: that run's process kills itself
+# with SIGKILL at that environment step, or in the middle of the K-th checkpoint it writes (the tests' kills)
 KILL_ENV_VAR = "SB3_MESO_COMPARE_KILL"
 # A dask worker runs in a temporary folder named <prefix><pid>@<host>@...: a folder left by a killed worker is
 # recognised, and removed, from its name
@@ -66,6 +67,8 @@ class RunSpec:
         an algorithm with its own hyperparameters, e.g. ``meso-pathwise``
     :param checkpoint_freq: environment steps between the run's exact checkpoints (``checkpoints/`` in its staging
         folder; 0: none); a run that was stopped resumes from its latest one (``sb3_meso.checkpoint``)
+    :param checkpoint_dir: where the checkpoints go instead (``""``: the staging folder): on dask, a folder every
+        worker reads and writes, so that the run of a worker that died resumes on the next
     """
 
     algo: str
@@ -81,6 +84,7 @@ class RunSpec:
     device: str = "auto"
     variant: str = ""
     checkpoint_freq: int = 0
+    checkpoint_dir: str = ""
 
     @property
     def label(self) -> str:
@@ -179,11 +183,14 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         verbose=1,
     )
     exp_manager.callbacks.append(metrics)
-    name, _, kill_step = os.environ.get(KILL_ENV_VAR, "").partition("@")
-    if name == spec.name:
-        exp_manager.callbacks.append(_kill_at(int(kill_step)))
+    for kill in filter(None, os.environ.get(KILL_ENV_VAR, "").split(",")):
+        name, _, when = kill.partition("@")
+        if name == spec.name and when.startswith("checkpoint"):
+            _kill_in_checkpoint(int(when.removeprefix("checkpoint")))
+        elif name == spec.name:
+            exp_manager.callbacks.append(_kill_at(int(when)))
     info: dict[str, Any] = {}
-    checkpoint_path = out_dir / CHECKPOINTS_DIR
+    checkpoint_path = Path(spec.checkpoint_dir) if spec.checkpoint_dir else out_dir / CHECKPOINTS_DIR
     checkpoints = None
     if spec.checkpoint_freq > 0 and checkpoint_dirs(checkpoint_path):
         try:
@@ -212,7 +219,34 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     metrics.eval_env.close()
     # The checkpoints served their purpose; a finished run's folder holds its results only
     shutil.rmtree(checkpoint_path, ignore_errors=True)
+    info["trained_steps"], info["gradient_steps"] = int(model.num_timesteps), _gradient_steps(model)
     return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), **info}
+
+
+def _gradient_steps(model: Any) -> int:
+    """The optimiser steps a model took (PPO counts epochs in ``_n_updates``: each is one step per minibatch)."""
+    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+
+    if isinstance(model, OnPolicyAlgorithm):
+        rollout = model.n_steps * model.n_envs
+        return int(model._n_updates) * -(-rollout // getattr(model, "batch_size", rollout))
+    return int(model._n_updates)
+
+
+def _kill_in_checkpoint(nth: int) -> None:
+    """SIGKILL this process once the ``nth`` checkpoint it writes is half written (``KILL_ENV_VAR``, for the tests)."""
+    from sb3_meso import checkpoint
+
+    write, written = checkpoint._write_durably, [0]
+
+    def write_then_maybe_die(path: Path, data: bytes) -> None:
+        write(path, data)
+        if path.name == checkpoint.STATE_FILE:
+            written[0] += 1
+            if written[0] == nth:
+                os.kill(os.getpid(), signal.SIGKILL)
+
+    checkpoint._write_durably = write_then_maybe_die
 
 
 def _kill_at(step: int) -> Any:
@@ -417,14 +451,16 @@ def _refuse_a_rerun() -> None:
 def run_remote(spec: RunSpec) -> tuple[dict[str, Any], dict[str, bytes]]:
     """
     Worker entry of the dask backend: run in a local temporary folder and return its files, so that workers need no
-    file system shared with the client. A task that dask starts again after its worker died fails at once
-    (:class:`RunRetried`), and the temporary folders of killed workers are removed first.
+    file system shared with the client. A task that dask starts again after its worker died resumes from the run's
+    latest checkpoint where the run has a ``checkpoint_dir`` (a folder the workers share), and otherwise fails at once
+    (:class:`RunRetried`). The temporary folders of killed workers are removed first.
 
     :param spec: the run
     :return: the content of ``run.json`` and ``{relative path: bytes}`` of every file the run wrote
     """
     remove_stale_run_folders()
-    _refuse_a_rerun()
+    if not (spec.checkpoint_dir and spec.checkpoint_freq > 0):
+        _refuse_a_rerun()
     prefix = f"{RUN_TMP_PREFIX}{os.getpid()}@{socket.gethostname()}@"
     with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
         out_dir = Path(tmp) / "run"

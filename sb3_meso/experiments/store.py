@@ -72,8 +72,12 @@ PER_RUN_KEYS = frozenset(
         "versions.numpy",
         # exact checkpoints change no number: how often a run took them, and whether it was resumed from one
         "checkpoint_freq",
+        "checkpoint_dir",
         "resumed",
         "checkpoint_refused",
+        # what a run did, not what it was asked to do
+        "trained_steps",
+        "gradient_steps",
     }
 )
 # Settings that run.json did not record before they existed, with the value such runs had: a run written then is
