@@ -53,17 +53,21 @@ def test_report_on_tiny_grid(tmp_path_factory, tmp_path):
     for algo in ALGOS:
         runs = [results / ENV / algo / f"seed_{seed}" for seed in SEEDS]
         finals = [pd.read_csv(run / EVALUATIONS_FILE).iloc[-1] for run in runs]
-        walls = [json.loads((run / "run.json").read_text())["wall_time_s"] for run in runs]
+        infos = [json.loads((run / "run.json").read_text()) for run in runs]
         returns = [f["mean_return"] for f in finals]
-        n_seeds, steps, mean, ci, iqm, smooth, ctrl, wall = rows[algo]
+        n_seeds, steps, mean, ci, iqm, smooth, ctrl, wall, trained, gradient = rows[algo]
         assert int(n_seeds) == len(SEEDS)
         assert int(steps) == int(finals[0]["timesteps"])
         assert mean == f"{np.mean(returns):.1f}"
-        assert ci == _ci(returns)
+        # 2 seeds < MIN_SEEDS_FOR_CI: the range, labelled as one, not a bootstrap CI
+        assert ci == f"range [{min(returns):.1f}, {max(returns):.1f}]"
         assert iqm == "n/a"  # 2 seeds < IQM_MIN_SEEDS
         assert smooth == f"{np.mean([f['action_smoothness'] for f in finals]):.4f}"
         assert ctrl == "n/a"  # Pendulum reports no reward_ctrl
-        assert wall == f"{np.mean(walls):.0f}"
+        assert wall == f"{np.mean([info['wall_time_s'] for info in infos]):.0f}"
+        # what the runner recorded: the seeds of a cell train the same steps
+        assert trained == str(infos[0]["trained_steps"]) and gradient == str(infos[0]["gradient_steps"])
+        assert {info["trained_steps"] for info in infos} == {infos[0]["trained_steps"]} and infos[0]["gradient_steps"] > 0
     summary = pd.read_csv(tmp_path / report.SUMMARY_FILE)
     assert sorted(summary["algo"]) == sorted(ALGOS)
 
@@ -125,9 +129,22 @@ def test_report_numbers_on_hand_made_results(tmp_path):
     _assert_figures(tmp_path, ["Hopper-v5"])
     rows = _table_rows(markdown, "Hopper-v5")
     assert list(rows) == ["meso", "td3"]
-    # meso: smoothness mean(0.1 .. 0.5) = 0.3; ctrl mean(-2 .. -6) = -4.0; wall mean(10 .. 50) = 30
-    assert rows["meso"] == ["5", "200", "22.0", _ci(finals), "3.0", "0.3000", "-4.0000", "30"]
-    assert rows["td3"] == ["3", "200", "30.0", _ci([10.0, 20.0, 60.0]), "n/a", "0.2000", "-2.0000", "7"]
+    # meso: smoothness mean(0.1 .. 0.5) = 0.3; ctrl mean(-2 .. -6) = -4.0; wall mean(10 .. 50) = 30; these run.json
+    # files record no trained steps (as the committed grids')
+    assert rows["meso"] == ["5", "200", "22.0", _ci(finals), "3.0", "0.3000", "-4.0000", "30", "not recorded", "not recorded"]
+    # td3: 3 seeds, below MIN_SEEDS_FOR_CI: its range, not a CI
+    assert rows["td3"] == [
+        "3",
+        "200",
+        "30.0",
+        "range [10.0, 60.0]",
+        "n/a",
+        "0.2000",
+        "-2.0000",
+        "7",
+        "not recorded",
+        "not recorded",
+    ]
     lo, hi = (float(x) for x in rows["meso"][3].strip("[]").split(","))
     assert 1.0 <= lo < 22.0 < hi <= 100.0
     assert "`td3/Hopper-v5/3`: RuntimeError: boom" in markdown
@@ -151,7 +168,9 @@ def test_bootstrap_and_iqm_edge_cases():
     assert math.isnan(report.iqm([1.0, 2.0, 3.0, 4.0]))
 
 
-def test_claims_table_verdicts(tmp_path):
+def test_claims_table_verdicts(tmp_path, monkeypatch):
+    # The aggregate rows' bootstrap is not what this test checks: fewer replications keep it fast
+    monkeypatch.setattr(report.aggregate, "AGGREGATE_REPS", 100)
     # meso: 5 seeds with higher return and std, lower smoothness; sac: 5 seeds. ppo: 2 seeds (too few).
     for seed in range(5):
         _write_run(
@@ -183,6 +202,8 @@ def test_claims_table_verdicts(tmp_path):
     assert verdicts["control cost lower (Table II: `reward_ctrl` closer to 0)"] == "**holds**"
     ppo = markdown.split("### meso vs ppo")[1].split("##")[0]
     assert "too few seeds for a verdict" in ppo and "(5 vs 2 seeds)" in ppo
+    # ppo's 2 seeds show their range, not a CI: final returns 20 and 21
+    assert "vs 20.5 range [20, 21] (5 vs 2 seeds)" in ppo
     assert "### meso vs td3" not in markdown, "a pair without runs has no table"
     assert "No claims table for `meso` vs `td3`: no finished runs of `td3`." in markdown
 

@@ -1,0 +1,129 @@
+"""
+The evidence at a glance: a short table of the committed grids' verdicts across tasks, written into README.md
+between the lines ``<!-- at-a-glance:start -->`` and ``<!-- at-a-glance:end -->``.
+
+    python benchmarks/at_a_glance.py           # rewrite README.md's block
+    python benchmarks/at_a_glance.py --check   # exit 1 if README.md's block is not what it would write
+
+It reads each grid's committed ``report.md`` (the claims tables' rows across tasks, which ``sb3-meso report``
+computes with rliable) and ``summary.csv`` (the steps each task ran), so it needs no training and no install: the
+standard library only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+RESULTS = Path("benchmarks") / "results"
+# The committed grids whose reports have the section across tasks, in the order of the README
+GRIDS = ("short_budget", "forward_kl", "mid_budget", "family")
+PAPER_STEPS = 1_000_000
+START, END = "<!-- at-a-glance:start -->", "<!-- at-a-glance:end -->"
+RETURN_CLAIM = "return at least the baseline's (Fig. 4)"
+PAIR_HEADING = re.compile(r"^### (\S+) vs (\S+)$")
+
+
+def budget(summary: Path) -> tuple[str, int]:
+    """
+    :param summary: a grid's ``summary.csv``
+    :return: its budget as a share of the paper's 1M steps (``0.5-0.8% (5k-8k steps)``: each task's budget is the
+        fewest steps any algorithm ran on it; PPO completes its last rollout past it), and its number of tasks
+    """
+    steps: dict[str, int] = {}
+    with summary.open(newline="") as file:
+        for row in csv.DictReader(file):
+            steps[row["env"]] = min(int(row["timesteps"]), steps.get(row["env"], sys.maxsize))
+    low, high = min(steps.values()), max(steps.values())
+
+    def share(n: int) -> str:
+        return f"{100 * n / PAPER_STEPS:g}"
+
+    def thousands(n: int) -> str:
+        return f"{n / 1000:g}k"
+
+    if low == high:
+        return f"{share(low)}% ({thousands(low)} steps)", len(steps)
+    return f"{share(low)}-{share(high)}% ({thousands(low)}-{thousands(high)} steps)", len(steps)
+
+
+def return_verdicts(report: Path) -> list[str]:
+    """
+    :param report: a grid's ``report.md``
+    :return: per claims pair, its probability of improvement on final return across tasks with its CI and verdict
+        (``P(meso > sac) = 0.520 [0.300, 0.740]: **inconclusive**``), or the report's line saying why it has none
+    """
+    verdicts, pair = [], None
+    for line in report.read_text().splitlines():
+        heading = PAIR_HEADING.match(line)
+        if heading:
+            pair = heading.groups()
+        elif line.startswith("## "):
+            pair = None
+        elif pair and line.startswith("| across ") and f"| {RETURN_CLAIM} |" in line:
+            cells = [cell.strip() for cell in line.strip("|").split("|")]
+            verdict, numbers = cells[2], cells[4]
+            # "P(a > b) = 0.5 [0.2, 0.8] (2 tasks, 5 vs 5 seeds per task)": the seeds go, the CI stays
+            verdicts.append(f"{numbers.split(' (', 1)[0]}: {verdict}")
+        elif line.startswith("No claims table for "):
+            verdicts.append(line[len("No claims table for ") :].rstrip("."))
+    return verdicts
+
+
+def block() -> str:
+    """The Markdown between the markers."""
+    lines = [
+        "**The evidence at a glance** (written by `benchmarks/at_a_glance.py` from the committed reports): for each "
+        "claims pair, the probability that a run of the first algorithm ends above a run of the second on a task, "
+        "averaged over the grid's tasks, with its 95% stratified-bootstrap CI over seeds (rliable) and its verdict "
+        "(holds only when the whole CI lies above 0.5; see [`docs/statistics.md`](docs/statistics.md)). Every grid "
+        "ran a small share of the paper's 1M steps.",
+        "",
+        "| grid | budget (share of the paper's 1M steps) | tasks | P(A > B) on final return across tasks [95% CI]: verdict |",
+        "| --- | --- | ---: | --- |",
+    ]
+    for grid in GRIDS:
+        folder = RESULTS / grid
+        share, tasks = budget(ROOT / folder / "summary.csv")
+        verdicts = return_verdicts(ROOT / folder / "report.md") or ["no claims pair"]
+        lines.append(f"| [`{grid}`]({folder.as_posix()}/) | {share} | {tasks} | {'<br>'.join(verdicts)} |")
+    return "\n".join(lines)
+
+
+def with_block(readme: str, content: str) -> str:
+    """
+    :param readme: README.md's text
+    :param content: the block
+    :return: the text with everything between the two markers replaced by ``content``
+    :raises SystemExit: when the markers are missing, repeated or out of order
+    """
+    if readme.count(START) != 1 or readme.count(END) != 1 or readme.index(START) > readme.index(END):
+        raise SystemExit(f"at_a_glance: {README.name} needs one line {START} and, after it, one line {END}")
+    head, rest = readme.split(START, 1)
+    _, tail = rest.split(END, 1)
+    return f"{head}{START}\n{content}\n{END}{tail}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 if README.md's block differs; write nothing")
+    args = parser.parse_args(argv)
+    readme = README.read_text()
+    updated = with_block(readme, block())
+    if args.check:
+        if updated != readme:
+            print(f"at_a_glance: {README.name}'s block is out of date: run python benchmarks/at_a_glance.py", file=sys.stderr)
+            return 1
+        return 0
+    if updated != readme:
+        README.write_text(updated)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

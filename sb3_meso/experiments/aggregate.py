@@ -1,0 +1,415 @@
+"""
+Statistics across tasks for ``sb3-meso report``, computed with rliable (Agarwal et al., 2021, "Deep Reinforcement
+Learning at the Edge of the Statistical Precipice"), and Holm's correction for the report's per-task claim cells.
+
+- *probability of improvement* ``P(A > B)``: on each task, the probability that a run of A scores above a run of B
+  (ties count 1/2: the Mann-Whitney U statistic over ``n_A * n_B``), averaged over the tasks
+  (``rliable.metrics.probability_of_improvement``);
+- *IQM*: the interquartile mean (25% trimmed mean) of every run's normalised score, all tasks pooled
+  (``rliable.metrics.aggregate_iqm``);
+- *performance profile*: the fraction of runs whose normalised score exceeds ``tau``, over a range of ``tau``
+  (``rliable.library.create_performance_profile``);
+- their 95% CIs: percentile intervals of rliable's stratified bootstrap (``rliable.library.get_interval_estimates``):
+  each algorithm's runs are resampled with replacement within each task, the tasks kept, ``AGGREGATE_REPS``
+  replications drawn from NumPy's global RNG seeded with ``AGGREGATE_SEED`` for every estimate (rliable draws its
+  resamples there, whatever ``random_state`` says), so each number is the same in every report.
+
+A statistic over tasks needs the same number of runs on every task (rliable's score matrices are runs x tasks), and
+gets a CI and a verdict from ``AGGREGATE_MIN_SEEDS`` runs per task and side on; below, only its point estimate.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import importlib.util
+import math
+import sys
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from types import ModuleType
+
+import numpy as np
+import pandas as pd
+
+AGGREGATE_MIN_SEEDS = 5
+# rliable's own choice for the probability of improvement and performance profiles; one number for every estimate
+AGGREGATE_REPS = 2000
+AGGREGATE_SEED = 0
+AGGREGATE_CONFIDENCE = 0.95
+HOLM_ALPHA = 0.05
+PROFILE_THRESHOLDS = 101
+
+
+@functools.cache
+def rliable_modules() -> tuple[ModuleType, ModuleType, ModuleType]:
+    """
+    rliable's ``library``, ``metrics`` and ``plot_utils``, imported on first use (they bring arch, seaborn and absl,
+    which nothing else of ``sb3-meso`` needs).
+
+    arch below 8 (the newest that rliable 1.2.0 accepts) imports its time-series models in ``arch/__init__``, and they
+    use pandas' private ``deprecate_kwarg`` with the signature it had before pandas 3; rliable uses only
+    ``arch.bootstrap``, which does not. When that import fails so, the arch package is registered without its
+    ``__init__`` (``arch.bootstrap`` and what it imports load as usual).
+    """
+    try:
+        from rliable import library
+    except TypeError as error:
+        if "deprecate_kwarg" not in str(error):
+            raise
+        spec = importlib.util.find_spec("arch")
+        if spec is None:
+            raise
+        sys.modules["arch"] = importlib.util.module_from_spec(spec)
+        from rliable import library
+    from rliable import metrics, plot_utils
+
+    return library, metrics, plot_utils
+
+
+def rliable_version() -> str:
+    """The installed rliable's version, for the report."""
+    from importlib.metadata import version
+
+    return version("rliable")
+
+
+@contextlib.contextmanager
+def _seeded_global_rng(seed: int) -> Iterator[None]:
+    """
+    NumPy's global RNG seeded with ``seed`` inside the block, and restored after it: rliable's stratified bootstraps
+    draw from it (``np.random.choice``), so an estimate does not depend on what was drawn before it, and the caller's
+    global random state is left as it was.
+    """
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            # arch's resampling of constant data warns; its percentile interval is still the right (degenerate) one
+            warnings.simplefilter("ignore", RuntimeWarning)
+            yield
+    finally:
+        np.random.set_state(state)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """
+    A statistic with its 95% stratified-bootstrap CI.
+
+    :param point: the statistic on the data
+    :param low: the CI's lower end (NaN when there is none: below ``AGGREGATE_MIN_SEEDS`` runs per task)
+    :param high: the CI's upper end (NaN likewise)
+    """
+
+    point: float
+    low: float = math.nan
+    high: float = math.nan
+
+    @property
+    def has_ci(self) -> bool:
+        """Whether the estimate has a CI (it was bootstrapped)."""
+        return not math.isnan(self.low)
+
+
+def probability_of_improvement(scores_a: np.ndarray, scores_b: np.ndarray, with_ci: bool = True) -> Estimate:
+    """
+    ``P(A > B)`` averaged over tasks, with its stratified-bootstrap CI (the runs of A and of B resampled independently
+    within each task).
+
+    :param scores_a: A's scores, runs x tasks
+    :param scores_b: B's scores, runs x tasks (the same tasks, in the same order; any number of runs)
+    :param with_ci: whether to bootstrap the CI
+    :return: the estimate
+    """
+    library, metrics, _ = rliable_modules()
+    if not with_ci:
+        return Estimate(float(metrics.probability_of_improvement(scores_a, scores_b)))
+    with _seeded_global_rng(AGGREGATE_SEED):
+        point, interval = library.get_interval_estimates(
+            {"pair": [scores_a, scores_b]},
+            metrics.probability_of_improvement,
+            reps=AGGREGATE_REPS,
+            confidence_interval_size=AGGREGATE_CONFIDENCE,
+        )
+    low, high = np.ravel(interval["pair"])
+    return Estimate(float(point["pair"]), float(low), float(high))
+
+
+def interquartile_mean(scores: np.ndarray, with_ci: bool = True) -> Estimate:
+    """
+    The IQM of all the scores (runs x tasks, pooled), with its stratified-bootstrap CI.
+
+    :param scores: runs x tasks
+    :param with_ci: whether to bootstrap the CI
+    :return: the estimate
+    """
+    library, metrics, _ = rliable_modules()
+    if not with_ci:
+        return Estimate(float(metrics.aggregate_iqm(scores)))
+    with _seeded_global_rng(AGGREGATE_SEED):
+        point, interval = library.get_interval_estimates(
+            {"algo": scores},
+            lambda x: np.array([metrics.aggregate_iqm(x)]),
+            reps=AGGREGATE_REPS,
+            confidence_interval_size=AGGREGATE_CONFIDENCE,
+        )
+    low, high = np.ravel(interval["algo"])
+    return Estimate(float(np.ravel(point["algo"])[0]), float(low), float(high))
+
+
+def iqm_curve(scores: np.ndarray, with_ci: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    The IQM at each evaluation step, with its stratified-bootstrap band (rliable's sample-efficiency curve).
+
+    :param scores: runs x tasks x steps
+    :param with_ci: whether to bootstrap the band (without: NaN bands)
+    :return: the IQM, the band's lower and upper ends, one value per step
+    """
+    library, metrics, _ = rliable_modules()
+
+    def per_step(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(x[..., step]) for step in range(x.shape[-1])])
+
+    if not with_ci:
+        nan = np.full(scores.shape[-1], math.nan)
+        return per_step(scores), nan, nan.copy()
+    with _seeded_global_rng(AGGREGATE_SEED):
+        point, interval = library.get_interval_estimates(
+            {"algo": scores}, per_step, reps=AGGREGATE_REPS, confidence_interval_size=AGGREGATE_CONFIDENCE
+        )
+    return np.asarray(point["algo"]), np.asarray(interval["algo"][0]), np.asarray(interval["algo"][1])
+
+
+def performance_profile(
+    scores: np.ndarray, thresholds: np.ndarray, with_ci: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """
+    The fraction of runs (all tasks pooled) whose score exceeds each threshold, with its stratified-bootstrap band.
+
+    :param scores: runs x tasks
+    :param thresholds: the thresholds ``tau``
+    :param with_ci: whether to bootstrap the band
+    :return: the profile, and its band (2 x thresholds) or None
+    """
+    library, _, _ = rliable_modules()
+    if not with_ci:
+        return np.asarray(library.score_distributions(scores, thresholds), dtype=np.float64), None
+    with _seeded_global_rng(AGGREGATE_SEED):
+        profiles, bands = library.create_performance_profile(
+            {"algo": scores}, thresholds, reps=AGGREGATE_REPS, confidence_interval_size=AGGREGATE_CONFIDENCE
+        )
+    return np.asarray(profiles["algo"], dtype=np.float64), np.asarray(bands["algo"], dtype=np.float64)
+
+
+def aggregate_verdict(low: float, high: float) -> str:
+    """
+    The verdict of a probability of improvement's CI: ``holds`` when the whole CI lies above 0.5, ``contradicted``
+    when it lies below, ``inconclusive`` otherwise (a CI that touches 0.5 includes it).
+
+    :param low: the CI's lower end
+    :param high: the CI's upper end
+    :return: the verdict
+    """
+    if low > 0.5:
+        return "holds"
+    if high < 0.5:
+        return "contradicted"
+    return "inconclusive"
+
+
+def holm_rejections(p_values: Sequence[float], alpha: float = HOLM_ALPHA) -> list[bool]:
+    """
+    Holm's step-down procedure (S. Holm, 1979, "A simple sequentially rejective multiple test procedure",
+    Scandinavian Journal of Statistics 6: 65-70): order the ``m`` p-values from the smallest; reject the hypothesis
+    of the ``k``-th smallest (``k = 1 .. m``) while ``p_(k) <= alpha / (m - k + 1)``, and keep it and every later one
+    from the first that is not. The probability of rejecting any true hypothesis is at most ``alpha``, however the
+    tests depend on each other.
+
+    :param p_values: one p-value per hypothesis
+    :param alpha: the family-wise error rate
+    :return: for each hypothesis, in the given order, whether it is rejected
+    """
+    m = len(p_values)
+    rejected = [False] * m
+    # sorted() is stable: equal p-values keep their order, and each faces its own (growing) threshold
+    for rank, index in enumerate(sorted(range(m), key=lambda i: p_values[i])):
+        if not p_values[index] <= alpha / (m - rank):
+            break
+        rejected[index] = True
+    return rejected
+
+
+@dataclass(frozen=True)
+class TaskScale:
+    """
+    How one task's returns are normalised: ``(return - zero) / (one - zero)``.
+
+    :param zero: the untrained policy's return: the mean return of the step-0 evaluation over the task's runs
+    :param zero_runs: how many runs that mean is over
+    :param one: the reference: the best mean final return (over seeds) of any algorithm on the task
+    :param one_algo: the algorithm that has it
+    """
+
+    zero: float
+    zero_runs: int
+    one: float
+    one_algo: str
+
+    def normalise(self, returns: np.ndarray | float) -> np.ndarray | float:
+        """:return: ``returns`` on this task's scale (0: the untrained policy, 1: the reference)"""
+        return (returns - self.zero) / (self.one - self.zero)
+
+
+def task_scales(
+    step0_returns: Mapping[str, Sequence[float]], final_returns: Mapping[tuple[str, str], Sequence[float]]
+) -> dict[str, TaskScale | str]:
+    """
+    Each task's normalisation (:class:`TaskScale`), or why it has none.
+
+    :param step0_returns: per task, the return of each run's evaluation at step 0 (every run of the task)
+    :param final_returns: per ``(task, algorithm)``, the final return of each of its runs
+    :return: per task (every task of either mapping), its scale or the reason it has none
+    """
+    tasks = sorted({*step0_returns, *(task for task, _ in final_returns)})
+    scales: dict[str, TaskScale | str] = {}
+    for task in tasks:
+        zeros = [x for x in step0_returns.get(task, ()) if math.isfinite(x)]
+        means = {algo: float(np.mean(v)) for (t, algo), v in final_returns.items() if t == task and len(v)}
+        if not zeros:
+            scales[task] = "no run evaluated the untrained policy (no evaluation at step 0)"
+            continue
+        if not means:
+            scales[task] = "no final returns"
+            continue
+        best = max(means, key=lambda algo: (means[algo], algo))
+        zero = float(np.mean(zeros))
+        if not means[best] > zero:
+            scales[task] = f"no algorithm's mean final return ({means[best]:.4g}) is above the untrained policy's ({zero:.4g})"
+            continue
+        scales[task] = TaskScale(zero=zero, zero_runs=len(zeros), one=means[best], one_algo=best)
+    return scales
+
+
+def score_matrix(values_by_task: Mapping[str, Sequence[float]], tasks: Sequence[str]) -> tuple[np.ndarray | None, str]:
+    """
+    rliable's runs x tasks matrix of one algorithm's values (NaNs left out), or why there is none.
+
+    :param values_by_task: per task, one value per run
+    :param tasks: the tasks, in the matrix's column order
+    :return: the matrix, or None and the reason: a task without a value, or tasks with different numbers of runs
+    """
+    columns = {task: [x for x in values_by_task.get(task, ()) if not math.isnan(x)] for task in tasks}
+    missing = [task for task, column in columns.items() if not column]
+    if missing:
+        return None, f"no value on {', '.join(missing)}"
+    counts = {task: len(column) for task, column in columns.items()}
+    if len(set(counts.values())) > 1:
+        return None, "different numbers of runs per task (" + ", ".join(f"{t}: {n}" for t, n in counts.items()) + ")"
+    return np.column_stack([np.asarray(columns[task], dtype=np.float64) for task in tasks]), ""
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """
+    ``P(A better than B)`` over tasks, judged.
+
+    :param verdict: ``holds`` / ``contradicted`` / ``inconclusive`` (:func:`aggregate_verdict`), ``no verdict`` (below
+        ``AGGREGATE_MIN_SEEDS`` runs per task on a side, a task missing for one side, or different numbers of runs
+        per task) or ``n/a`` (measured on neither side on some task)
+    :param text: the numbers, or why there are none
+    :param estimate: the probability of improvement (None when it cannot be computed)
+    """
+
+    verdict: str
+    text: str
+    estimate: Estimate | None = None
+
+
+def compare(
+    values_a: Mapping[str, Sequence[float]],
+    values_b: Mapping[str, Sequence[float]],
+    tasks: Sequence[str],
+    names: tuple[str, str],
+    higher: bool = True,
+) -> Comparison:
+    """
+    The probability that A does better than B across ``tasks`` (``P(A > B)``, or ``P(A < B)`` when lower is better),
+    with its CI and verdict.
+
+    :param values_a: A's values per task, one per run
+    :param values_b: B's values per task, one per run
+    :param tasks: every task the comparison must cover
+    :param names: the names of A and B
+    :param higher: whether higher values are better
+    :return: the comparison
+    """
+    label = f"P({names[0]} {'>' if higher else '<'} {names[1]})"
+    (a, why_a), (b, why_b) = score_matrix(values_a, tasks), score_matrix(values_b, tasks)
+    unmeasured = [
+        task
+        for task in tasks
+        if not any(not math.isnan(x) for x in values_a.get(task, ()))
+        and not any(not math.isnan(x) for x in values_b.get(task, ()))
+    ]
+    if unmeasured:
+        return Comparison("n/a", f"not measured on {', '.join(unmeasured)}")
+    if a is None or b is None:
+        why = "; ".join(f"{name}: {why}" for name, why in zip(names, (why_a, why_b), strict=True) if why)
+        return Comparison("no verdict", f"{label} not computed: {why}")
+    sign = 1.0 if higher else -1.0
+    seeds = f"{len(tasks)} task{'s' * (len(tasks) > 1)}, {a.shape[0]} vs {b.shape[0]} seeds per task"
+    if min(a.shape[0], b.shape[0]) < AGGREGATE_MIN_SEEDS:
+        estimate = probability_of_improvement(sign * a, sign * b, with_ci=False)
+        return Comparison(
+            "no verdict",
+            f"{label} = {estimate.point:.3f} ({seeds}; no CI and no verdict below {AGGREGATE_MIN_SEEDS} seeds per side)",
+            estimate,
+        )
+    estimate = probability_of_improvement(sign * a, sign * b)
+    return Comparison(
+        aggregate_verdict(estimate.low, estimate.high),
+        f"{label} = {estimate.point:.3f} [{estimate.low:.3f}, {estimate.high:.3f}] ({seeds})",
+        estimate,
+    )
+
+
+def common_steps(curves: Sequence[pd.Series]) -> np.ndarray:
+    """
+    :param curves: one run's return per evaluation step each (indexed by step)
+    :return: the steps at which every one of them was evaluated, ascending
+    """
+    steps = set(curves[0].dropna().index) if curves else set()
+    for curve in curves[1:]:
+        steps &= set(curve.dropna().index)
+    return np.array(sorted(steps), dtype=np.int64)
+
+
+def normalised_curves(
+    curves_by_task: Mapping[str, Sequence[pd.Series]], tasks: Sequence[str], scales: Mapping[str, TaskScale]
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """
+    One algorithm's normalised returns over training, as rliable's runs x tasks x steps array.
+
+    :param curves_by_task: per task, each run's return per evaluation step
+    :param tasks: the tasks (each must have a scale)
+    :param scales: the tasks' normalisation
+    :return: the steps every run on every task was evaluated at, and the array; None when a task has no run or the
+        tasks have different numbers of runs
+    """
+    if any(not curves_by_task.get(task) for task in tasks) or len({len(curves_by_task[task]) for task in tasks}) > 1:
+        return None
+    steps = common_steps([curve for task in tasks for curve in curves_by_task[task]])
+    if not len(steps):
+        return None
+    array = np.stack(
+        [
+            np.column_stack(
+                [scales[task].normalise(curve.loc[steps].to_numpy(dtype=np.float64)) for curve in curves_by_task[task]]
+            ).T
+            for task in tasks
+        ],
+        axis=1,
+    )
+    return steps, array
