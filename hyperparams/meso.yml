@@ -55,7 +55,7 @@ Swimmer-v5:
   <<: *paper-defaults
   alpha_prime_weight: 1.0
 
-# Roboschool Flagrun tasks, from pybullet-envs-gymnasium (pip install 'sb3-meso[pybullet]')
+# Roboschool Flagrun tasks, from pybullet-envs-gymnasium (pip install '.[pybullet]' in a clone of this repository)
 HumanoidFlagrunBulletEnv-v0:
   <<: *paper-defaults
   alpha_prime_weight: 0.0

@@ -1,5 +1,10 @@
-"""``sb3-meso`` console script: ``sb3-meso {train,enjoy,compare,report} ...``."""
+"""
+``sb3-meso`` console script: ``sb3-meso {train,enjoy,compare,report} ...``.
 
+``--help`` and ``--version`` import nothing heavy (no torch): a command's module is imported only to run it.
+"""
+
+import difflib
 import importlib
 import sys
 
@@ -29,7 +34,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         if argv and argv[0] not in ("-h", "--help"):
-            sys.exit(f"{usage()}\nsb3-meso: unknown command {argv[0]!r}")
+            close = difflib.get_close_matches(argv[0], list(COMMANDS), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            sys.exit(f"{usage()}\nsb3-meso: unknown command {argv[0]!r}{hint}")
         print(usage())
         return
     command, *rest = argv

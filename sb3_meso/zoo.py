@@ -5,7 +5,8 @@ RL Zoo integration: register MeSO as ``--algo meso`` (and ``meso_tqc``, ``meso_c
 :func:`register_meso_in_zoo` adds the three to every table the zoo looks algorithms up in
 (``rl_zoo3.utils.ALGOS``, shared by ``train``, ``enjoy``, ``exp_manager``, ``record_video``...,
 and the hyperparameter sampler/converter tables of ``rl_zoo3.hyperparams_opt``), and registers the
-PyBullet tasks of the paper when ``pybullet-envs-gymnasium`` (extra ``sb3-meso[pybullet]``) is installed.
+PyBullet tasks of the paper when ``pybullet-envs-gymnasium`` (the extra ``sb3-meso[pybullet]``: ``pip install
+'.[pybullet]'`` in a clone) is installed.
 ``python -m sb3_meso.train`` / ``python -m sb3_meso.enjoy`` call it, then run the zoo's own scripts.
 """
 
@@ -111,8 +112,9 @@ def sample_meso_tqc_params(trial: optuna.Trial, n_actions: int, n_envs: int, add
 def _missing_pybullet(**kwargs: Any) -> gym.Env:
     """Entry point registered for the Flagrun ids when ``pybullet-envs-gymnasium`` is not installed."""
     raise ImportError(
-        f"This environment comes from the `pybullet-envs-gymnasium` package, which is not installed: "
-        f"install it with `pip install '{PYBULLET_EXTRA}'` (or `pip install pybullet-envs-gymnasium`)."
+        "This environment comes from the `pybullet-envs-gymnasium` package, which is not installed: install it with "
+        f"`pip install pybullet-envs-gymnasium` (or, in a clone of sb3-meso, the extra {PYBULLET_EXTRA}: "
+        "`pip install '.[pybullet]'`)."
     )
 
 

@@ -116,7 +116,7 @@ TINY_ARGS = [
     "--n-eval-episodes",
     "1",
     "--hyperparams",
-    "ppo:n_steps=64",
+    "ppo:n_steps=75",
     "--n-workers",
     "2",
 ]

@@ -1,4 +1,8 @@
-"""The ``sb3-meso`` console script dispatches to the module entry points."""
+"""The ``sb3-meso`` console script dispatches to the module entry points; its messages; its start-up time."""
+
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -23,7 +27,7 @@ def test_dispatches_to_module_main(monkeypatch):
 def test_unknown_command_exits_with_usage():
     with pytest.raises(SystemExit) as error:
         cli.main(["trian"])
-    assert "unknown command 'trian'" in str(error.value) and "usage: sb3-meso" in str(error.value)
+    assert "unknown command 'trian' (did you mean 'train'?)" in str(error.value) and "usage: sb3-meso" in str(error.value)
 
 
 def test_help_lists_commands_with_what_each_does(capsys):
@@ -47,3 +51,74 @@ def test_console_script_is_declared():
 
     (script,) = [ep for ep in entry_points(group="console_scripts") if ep.name == "sb3-meso"]
     assert script.value == "sb3_meso.cli:main"
+
+
+@pytest.mark.parametrize("argv", [["--version"], ["--help"]])
+def test_version_and_help_start_without_torch_in_under_5_seconds(argv):
+    code = f"import sys; from sb3_meso import cli; cli.main({argv!r}); print('torch' in sys.modules)"
+    start = time.perf_counter()
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    elapsed = time.perf_counter() - start
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[-1] == "False", "sb3-meso imported torch to answer"
+    assert elapsed < 5.0, f"sb3-meso {argv[0]} took {elapsed:.1f} s"
+    # and through the console script's entry, in its own process
+    start = time.perf_counter()
+    result = subprocess.run([sys.executable, "-m", "sb3_meso.cli", *argv], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "sb3-meso" in result.stdout and time.perf_counter() - start < 5.0
+
+
+def test_the_package_still_gives_its_classes():
+    import sb3_meso
+
+    assert sb3_meso.__all__ == ["MeSO", "MeSOCrossQ", "MeSOTQC", "TrainingDivergedError", "__version__"]
+    from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC, TrainingDivergedError
+    from sb3_meso.meso import MeSO as defined
+
+    assert MeSO is defined and {MeSOCrossQ.__name__, MeSOTQC.__name__} == {"MeSOCrossQ", "MeSOTQC"}
+    assert issubclass(TrainingDivergedError, Exception) and "MeSO" in dir(sb3_meso)
+    with pytest.raises(AttributeError, match="no attribute 'NoSuch'"):
+        sb3_meso.NoSuch
+
+
+@pytest.mark.timeout(300)
+def test_train_with_a_bad_env_id_is_one_line_without_a_traceback(tmp_path):
+    command = [sys.executable, "-m", "sb3_meso.cli", "train", "--algo", "sac", "--env", "Pendulm-v1"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert result.returncode != 0
+    assert "Traceback" not in result.stdout + result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("sb3-meso train: --env: 'Pendulm-v1' is not a registered environment id") and "Pendulum" in line
+    assert list(tmp_path.iterdir()) == [], "nothing written"
+
+
+def test_train_with_a_mistyped_algorithm_suggests_the_right_one():
+    from sb3_meso import train
+
+    with pytest.raises(SystemExit) as error:
+        train.main(["--algo", "mseo", "--env", "Pendulum-v1"])
+    assert str(error.value).startswith("sb3-meso train: --algo: unknown algorithm 'mseo' (did you mean 'meso'?)")
+
+
+def test_compare_suggests_algorithms_and_keys():
+    from sb3_meso.experiments.grid import GridError, parse_algo_seeds, parse_hyperparams, validate_grid
+
+    errors = validate_grid(["mseo", "sac"], ["Pendulum-v1"], {"mseo": {}, "sac": {"lerning_rate": 1e-3}})
+    assert any(error.startswith("--algos: unknown algorithm 'mseo' (did you mean 'meso'?)") for error in errors)
+    assert "--hyperparams: sac does not take 'lerning_rate' (did you mean 'learning_rate'?)" in errors
+    # a valid override for an algorithm mistyped in --algos: the typo is named, the override is not called malformed
+    errors = []
+    parse_hyperparams(["meso:beta=-1"], ["mseo", "sac"], errors)
+    assert errors == [
+        "--hyperparams: 'meso:beta=-1' is for meso, which is not in --algos ['mseo', 'sac'] "
+        "('mseo' there looks like a typo of 'meso')"
+    ]
+    errors = []
+    parse_hyperparams(["meso:beta=-1"], ["sac"], errors)
+    assert errors == ["--hyperparams: 'meso:beta=-1' is for meso, which is not in --algos ['sac']: add meso to --algos"]
+    with pytest.raises(
+        GridError, match=r"'mseo:beta=1' is for 'mseo', not one of --algos \['meso'\] \(did you mean 'meso'\?\)"
+    ):
+        parse_hyperparams(["mseo:beta=1"], ["meso"])
+    with pytest.raises(GridError, match=r"--algo-seeds: 'sca=1' is for 'sca'.*\(did you mean 'sac'\?\)"):
+        parse_algo_seeds(["sca=1"], ["meso", "sac"], [0])

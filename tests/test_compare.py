@@ -22,6 +22,10 @@ from sb3_meso.experiments.grid import (
 )
 from sb3_meso.experiments.store import RUN_FILE
 
+# The tiny grid's PPO rollouts: n_envs 4 x this n_steps, which divides its budget (compare refuses a budget that is not
+# a whole number of rollouts)
+TINY_PPO_N_STEPS = int(next(item for item in TINY_ARGS if item.startswith("ppo:n_steps=")).partition("=")[2])
+
 
 def _mtimes(results: Path) -> dict[Path, int]:
     return {d: (results / d / RUN_FILE).stat().st_mtime_ns for d in RUN_DIRS}
@@ -64,9 +68,11 @@ def test_tiny_grid_writes_every_file(tmp_path_factory):
     # meso got its hyperparameters from our meso.yml (beta), PPO the override on top of the zoo's file
     assert meso_info["hyperparams"]["beta"] == 0.7
     ppo_info = json.loads((results / RUN_DIRS[2] / RUN_FILE).read_text())
-    assert ppo_info["hyperparams"]["n_steps"] == 64 and ppo_info["hyperparams"]["n_envs"] == 4
-    # PPO: 4 envs x 64 steps per rollout: 300 steps take 2 rollouts
-    assert pd.read_csv(results / RUN_DIRS[2] / EVALUATIONS_FILE)["timesteps"].iloc[-1] == 512
+    assert ppo_info["hyperparams"]["n_steps"] == TINY_PPO_N_STEPS and ppo_info["hyperparams"]["n_envs"] == 4
+    # PPO: whole rollouts of 4 envs x n_steps make its budget: it stops there, as the off-policy runs do
+    assert N_TIMESTEPS % (4 * TINY_PPO_N_STEPS) == 0
+    assert pd.read_csv(results / RUN_DIRS[2] / EVALUATIONS_FILE)["timesteps"].iloc[-1] == N_TIMESTEPS
+    assert pd.read_csv(results / RUN_DIRS[0] / EVALUATIONS_FILE)["timesteps"].iloc[-1] == N_TIMESTEPS
     # off-policy runs record Q, PPO does not
     assert pd.read_csv(results / RUN_DIRS[0] / EVALUATIONS_FILE)["q_min_mean"].notna().any()
     assert pd.read_csv(results / RUN_DIRS[2] / EVALUATIONS_FILE)["q_min_mean"].isna().all()
@@ -82,7 +88,7 @@ def test_rerun_does_nothing_and_deleted_run_is_redone(tmp_path_factory, tmp_path
         {ENV: N_TIMESTEPS},
         {ENV: EVAL_FREQ},
         n_eval_episodes=1,
-        hyperparams={"ppo": {"n_steps": 64}},
+        hyperparams={"ppo": {"n_steps": TINY_PPO_N_STEPS}},
     )
     before = _mtimes(results)
     summary = run_grid(specs, results, n_workers=2)
@@ -113,14 +119,16 @@ def test_rerun_does_nothing_and_deleted_run_is_redone(tmp_path_factory, tmp_path
 def test_other_settings_are_refused(tmp_path_factory, capsys):
     results = tiny_grid(tmp_path_factory)["dir"]
     before = _mtimes(results)
-    args = [a if a != str(N_TIMESTEPS) else "400" for a in TINY_ARGS]
+    # twice the budget: a whole number of PPO's rollouts still
+    args = [a if a != str(N_TIMESTEPS) else str(2 * N_TIMESTEPS) for a in TINY_ARGS]
     with pytest.raises(SystemExit) as exc_info:
         compare.main([*args, "--results-dir", str(results)])
     # a usage error, not a failed run
     assert exc_info.value.code == 2
-    out = capsys.readouterr().out
+    out = " ".join(capsys.readouterr().out.split())
     assert "nothing was run" in out and "other settings" in out
-    assert "n_timesteps (recorded 300, asked 400)" in out and "--variant NAME=ALGO:KEY=VALUE" in out
+    assert f"the finished runs have n_timesteps {N_TIMESTEPS}, this grid asks for {2 * N_TIMESTEPS}" in out
+    assert "a new results folder (--results-dir)" in out and "--variant NAME=ALGO:KEY=VALUE" in out
     assert _mtimes(results) == before
 
 

@@ -37,6 +37,7 @@ FAST = [
     ENV,
     "--hyperparams",
     "meso:learning_starts=1000000",
+    "--allow-untrained",
     "--n-eval-episodes",
     "1",
     "--n-timesteps",
@@ -46,7 +47,7 @@ FAST = [
     "--no-save-models",
 ]
 # The tiny grid's settings (conftest.TINY_ARGS): ppo's override, and the meso cell's, for runs that join it
-TINY_PPO = {"ppo": {"n_steps": 64}}
+TINY_PPO = {"ppo": {"n_steps": 75}}
 TINY_MESO = ["--algos", "meso", "--envs", ENV, "--n-timesteps", "300", "--eval-freq", "150", "--n-eval-episodes", "1"]
 
 
@@ -137,10 +138,10 @@ def edited_meso_yml(tmp_path: Path) -> str:
 @pytest.mark.parametrize(
     ("change", "expected"),
     [
-        ("beta", "hyperparams.beta (recorded 0.7, asked 0.0)"),
-        ("budget", "n_timesteps (recorded 300, asked 400)"),
-        ("meso.yml", "hyperparams.learning_rate (recorded 0.001, asked 0.002)"),
-        ("version", 'versions.sb3_meso (recorded "0.1.0", asked "99.0")'),
+        ("beta", "the finished runs have hyperparams.beta 0.7, this grid asks for 0.0"),
+        ("budget", "the finished runs have n_timesteps 300, this grid asks for 400"),
+        ("meso.yml", "the finished runs have hyperparams.learning_rate 0.001, this grid asks for 0.002"),
+        ("version", "the finished runs have sb3_meso 0.1.0, this grid asks for 99.0"),
     ],
 )
 def test_runs_of_another_configuration_do_not_join_a_cell(grid_copy, tmp_path, monkeypatch, capsys, change, expected):
@@ -181,7 +182,8 @@ def test_a_new_seed_of_the_same_configuration_and_a_variant_join_no_other_cell(g
     # ... but one grid asking for two configurations in a cell is refused
     other = RunSpec("meso", ENV, 3, n_timesteps=400, eval_freq=150, n_eval_episodes=1)
     (conflict,) = _cell_conflicts(store, [*same, other])
-    assert "seed 3 of the grid" in conflict and "n_timesteps (recorded 300, asked 400)" in conflict
+    assert "seed 3 of the grid" in conflict
+    assert "its first run in the grid has n_timesteps 300, this one asks for 400" in conflict
 
 
 # --- (7) symbolic links ----------------------------------------------------------------------------------------
@@ -424,6 +426,7 @@ def test_a_dask_worker_death_fails_its_run_without_a_rerun_and_sigterm_stops_com
     # Two workers, two runs: once one worker is killed, dask's rerun of its run is the only task left to start
     argv = [*FAST, "--seeds", "0", "1", "--n-workers", "2", "--backend", "dask", "--results-dir", str(results)]
     argv[argv.index("200")] = "100000"  # long enough to be caught in flight
+    argv += ["--checkpoint-freq", "0"]  # with no checkpoint to resume from, a rerun is refused
     output = tmp_path / "compare.out"
     with open(output, "w") as out:
         parent = subprocess.Popen(

@@ -13,18 +13,21 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import RUN_DIRS, tiny_grid
+from conftest import RUN_DIRS, TINY_ARGS, tiny_grid
 
 from sb3_meso.callbacks import EVALUATIONS_FILE
 from sb3_meso.experiments import compare, report
 from sb3_meso.experiments.backends import run_grid
-from sb3_meso.experiments.grid import build_grid, eval_freq_per_env
+from sb3_meso.experiments.grid import build_grid, evaluation_warnings, plan_evaluations
 from sb3_meso.experiments.store import RUN_FILE, ResultsStore
 
 ENV = "Pendulum-v1"
-TINY_OVERRIDES = {"ppo": {"n_steps": 64}}
-# MeSO that only steps the env (no gradient step before learning_starts): runs of a few seconds
-FAST_MESO = ["--algos", "meso", "--envs", ENV, "--hyperparams", "meso:learning_starts=1000000", "--n-eval-episodes", "1"]
+# The tiny grid's PPO override (conftest.TINY_ARGS), for runs that join its cells
+TINY_OVERRIDES = {"ppo": {"n_steps": int(next(a for a in TINY_ARGS if a.startswith("ppo:n_steps=")).partition("=")[2])}}
+# MeSO that only steps the env (no gradient step before learning_starts, which compare runs with --allow-untrained
+# only): runs of a few seconds
+FAST_MESO = ["--algos", "meso", "--envs", ENV, "--hyperparams", "meso:learning_starts=1000000", "--allow-untrained"]
+FAST_MESO += ["--n-eval-episodes", "1"]
 
 
 def compare_command(results: Path, seeds: list[int], n_timesteps: int, n_workers: int) -> list[str]:
@@ -290,11 +293,11 @@ def test_bad_input_is_listed_before_any_run(tmp_path, capsys):
     assert not results.exists()
 
 
-def test_default_eval_freq_adapts_to_a_short_budget(capsys):
-    from rich.console import Console
-
-    console = Console(file=sys.stdout)
-    assert eval_freq_per_env(None, ["A", "B"], {"A": 800, "B": 50_000}, console) == {"A": 40, "B": 10_000}
-    assert "evaluating every 40 steps instead" in capsys.readouterr().out
-    assert eval_freq_per_env(["5000"], ["A"], {"A": 800}, console) == {"A": 5000}
-    assert "only the final evaluation" in capsys.readouterr().out
+def test_default_eval_freq_adapts_to_a_short_budget():
+    # no step limit known (the share cannot be counted): about 20 evaluations on a budget below the default interval
+    plans = plan_evaluations(None, None, ["A", "B"], {"A": 800, "B": 50_000}, {"A": None, "B": None})
+    assert {env: plan.eval_freq for env, plan in plans.items()} == {"A": 40, "B": 10_000}
+    assert "its cost is not known" in plans["A"].describe("A")
+    plans = plan_evaluations(["5000"], None, ["A"], {"A": 800}, {"A": None})
+    assert plans["A"].eval_freq == 5000
+    assert any("only the evaluations at the start and the final one" in w for w in evaluation_warnings(plans))

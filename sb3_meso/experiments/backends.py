@@ -3,8 +3,9 @@ Running a grid (:func:`run_grid`): the finished runs skipped, the others on a ba
 
 - local: one spawned process per run on this machine, at most ``n_workers`` at a time; a
   process that dies is its run's failure alone;
-- dask: each run on a worker of a ``distributed`` cluster, its files sent back and committed here; a run whose
-  worker dies fails, dask's rerun of it is stopped.
+- dask: each run on a worker of a ``distributed`` cluster, its files sent back and committed here. With a checkpoint
+  folder that every worker shares, a run whose worker dies is resumed from its latest checkpoint by dask's rerun;
+  without one, it fails, and dask's rerun of it is stopped.
 
 Either way, the results folder goes through :mod:`sb3_meso.experiments.store`, under its lock; SIGINT or SIGTERM
 stop the runs in flight, and a results folder that can no longer be written (a full disk) fails the run that found
@@ -16,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import json
 import os
 import signal
 import threading
@@ -41,6 +43,16 @@ from sb3_meso.experiments.runner import (
     run_remote,
 )
 from sb3_meso.experiments.store import LOG_FILE, ResultsStore, StoredRun
+
+# The runs' checkpoints on a LocalCluster, in the results folder (its workers share this machine's file system)
+DASK_CHECKPOINTS_DIR = ".dask-checkpoints"
+
+
+def _with_checkpoint_dir(spec: RunSpec, checkpoint_dir: str | os.PathLike | None) -> RunSpec:
+    """The run with its checkpoints in its own folder under ``checkpoint_dir``, or with none if there is none."""
+    if checkpoint_dir is None or spec.checkpoint_freq == 0:
+        return dataclasses.replace(spec, checkpoint_freq=0)
+    return dataclasses.replace(spec, checkpoint_dir=str(Path(checkpoint_dir).resolve() / spec.relative_dir()))
 
 
 class BackendUnavailable(ImportError):
@@ -234,14 +246,63 @@ def _run_processes(
                 process.join()
 
 
-def _differences(recorded: dict[str, str], asked: dict[str, str]) -> str:
-    """``key (recorded R, asked A)`` for each setting whose values (JSON text) differ, or that one side lacks."""
-    keys = sorted(set(recorded) | set(asked))
-    return ", ".join(
-        f"{key} (recorded {recorded.get(key, 'nothing')}, asked {asked.get(key, 'nothing')})"
-        for key in keys
-        if recorded.get(key) != asked.get(key)
-    )
+def _readable(text: str) -> str:
+    """A setting's value (JSON text) as a person reads it: a string without its quotes."""
+    try:
+        value = json.loads(text)
+    except ValueError:
+        return text
+    return value if isinstance(value, str) else text
+
+
+def _setting_name(key: str) -> str:
+    """How a message names a setting: its key (``hyperparams.beta``), a package's version by the package's name."""
+    if key == "versions.sb3_meso_training_code":
+        return "training code"
+    return key.removeprefix("versions.")
+
+
+def _listed(items: list[str]) -> str:
+    """``a``, ``a and b``, ``a, b and c``."""
+    return items[0] if len(items) == 1 else f"{', '.join(items[:-1])} and {items[-1]}"
+
+
+def _differences(recorded: dict[str, str], asked: dict[str, str], have: str, ask: str) -> str:
+    """
+    In words, the settings whose values (JSON text) differ, or that one side lacks: ``"the finished runs have
+    n_timesteps 3000, this grid asks for 4000"``. A key that only repeats another one's difference (the spec's
+    ``spec.n_timesteps``, an override's ``hyperparams_overrides.beta`` beside the ``hyperparams.beta`` it sets) is
+    left out.
+
+    :param recorded: the settings there are
+    :param asked: the settings asked for
+    :param have: who has ``recorded``, e.g. ``"the finished runs have"``
+    :param ask: who asks for ``asked``, e.g. ``"this grid asks for"``
+    :return: the sentence, or ``""`` when nothing differs
+    """
+    keys = [key for key in sorted(set(recorded) | set(asked)) if recorded.get(key) != asked.get(key)]
+    plain = {key for key in keys if not key.startswith(("spec.", "hyperparams_overrides."))}
+    repeats = {
+        key for key in keys if key.startswith("spec.") and (key.removeprefix("spec.") in plain or key == "spec.hyperparams")
+    }
+    repeats |= {
+        key for key in keys if key.startswith("hyperparams_overrides.") and f"hyperparams.{key.split('.', 1)[1]}" in plain
+    }
+    keys = [key for key in keys if key not in repeats]
+    if not keys:
+        return ""
+
+    def values(settings: dict[str, str], named: bool) -> str:
+        return _listed(
+            [
+                (f"{_setting_name(key)} " if named else "") + _readable(settings[key]) if key in settings else f"no {key}"
+                for key in keys
+            ]
+        )
+
+    if len(keys) == 1 and keys[0] in asked:
+        return f"{have} {values(recorded, True)}, {ask} {values(asked, False)}"
+    return f"{have} {values(recorded, True)}; {ask} {values(asked, True)}"
 
 
 def _cell_conflicts(store: ResultsStore, specs: Sequence[RunSpec]) -> list[str]:
@@ -262,12 +323,12 @@ def _cell_conflicts(store: ResultsStore, specs: Sequence[RunSpec]) -> list[str]:
         wanted = StoredRun(store.run_dir(*spec.key), expected_info(spec)).settings
         if cell_dir not in asked:
             asked[cell_dir] = (f"{spec.label}/{spec.env_id}", wanted)
-        elif differences := _differences(asked[cell_dir][1], wanted):
+        elif differences := _differences(asked[cell_dir][1], wanted, "its first run in the grid has", "this one asks for"):
             conflicts.setdefault((asked[cell_dir][0], differences), []).append(f"seed {spec.seed} of the grid")
     for stored in store.runs():
         if stored.ok and stored.info is not None and stored.path.parent in asked:
             cell, wanted = asked[stored.path.parent]
-            if differences := _differences(stored.settings, wanted):
+            if differences := _differences(stored.settings, wanted, "the finished runs have", "this grid asks for"):
                 conflicts.setdefault((cell, differences), []).append(stored.path.name)
     return [f"{cell} ({', '.join(runs)}): {differences}" for (cell, differences), runs in conflicts.items()]
 
@@ -296,6 +357,7 @@ def run_grid(
     backend: str = "local",
     scheduler_address: str | None = None,
     console: Console | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
 ) -> GridSummary:
     """
     Run every unfinished run of a grid, holding the results folder's lock throughout.
@@ -307,6 +369,9 @@ def run_grid(
     :param scheduler_address: address of the dask scheduler (``tcp://host:8786``); with ``backend="dask"`` and no
         address, a ``LocalCluster`` is started for the grid
     :param console: where progress goes (default: stdout)
+    :param checkpoint_dir: dask: the folder, shared by every worker, of the runs' checkpoints (a run's own under
+        it, in the layout of the results folder); default with a ``LocalCluster``: :data:`DASK_CHECKPOINTS_DIR` in
+        the results folder; with a scheduler address and none given, the runs take no checkpoints
     :return: what was skipped, completed and failed
     :raises ResultsFolderBusy: another process holds the results folder
     :raises ResultsFolderUnusable: the results folder cannot be written where the grid's runs go (nothing was run)
@@ -330,10 +395,10 @@ def run_grid(
             store.check_writable(*spec.key)
         if conflicts := _cell_conflicts(store, specs):
             raise GridError(
-                f"{results_dir} holds finished runs recorded with other settings than this grid's, in the same cell "
-                f"(env x algorithm or variant), which must hold one configuration: {'; '.join(conflicts)}. "
-                "Run another configuration under its own name (--variant NAME=ALGO:KEY=VALUE), use another "
-                "--results-dir, or delete those runs to redo them."
+                f"{results_dir} holds finished runs with other settings than this grid's in the same cell (env x "
+                f"algorithm or variant), and the runs of a cell are pooled, so they must share one configuration: "
+                f"{'; '.join(conflicts)}. To train the new settings, give them a new results folder (--results-dir) "
+                "or a name of their own (--variant NAME=ALGO:KEY=VALUE); to redo those runs with them, delete the runs."
             )
         todo = []
         for spec in specs:
@@ -345,6 +410,10 @@ def run_grid(
                 console.print(f"redoing {spec.name}: {'; '.join(stored.problems)}", highlight=False)
             store.discard_staging(*spec.key)
             todo.append(spec)
+        if backend == "dask":
+            if checkpoint_dir is None and scheduler_address is None:
+                checkpoint_dir = store.root / DASK_CHECKPOINTS_DIR
+            todo = [_with_checkpoint_dir(spec, checkpoint_dir) for spec in todo]
         with _sigterm_interrupts(), _Reporter(todo, len(summary.skipped), console) as reporter:
             if todo and backend == "local":
                 _run_processes(todo, store, min(n_workers or available_cores(), len(todo)), summary, reporter)
@@ -366,7 +435,9 @@ def _run_dask(
         from distributed import Client, LocalCluster
         from distributed import as_completed as dask_as_completed
     except ImportError as e:  # pragma: no cover
-        raise BackendUnavailable("--backend dask needs dask.distributed: pip install 'sb3-meso[dask]'") from e
+        raise BackendUnavailable(
+            "--backend dask needs dask.distributed: pip install '.[dask]' in a clone of this repository"
+        ) from e
 
     def outcome(future: Any, spec: RunSpec) -> dict[str, Any]:
         """Commit a finished task's run, or its failure (``OSError`` if neither can be written)."""

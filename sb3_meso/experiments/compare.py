@@ -13,10 +13,15 @@ log and exit signal. The grid is resumable: a finished run whose files match its
 run that was interrupted (only its ``.partial`` folder exists) or whose files are damaged starts again from scratch,
 and a run that failed is reported at the end and tried again by the next invocation.
 
-Example::
+Before any run starts, a run that cannot train within its budget (``learning_starts`` at or above it, a rollout
+longer than it) is refused unless ``--allow-untrained``, and so is a budget that is not a whole number of a run's
+rollouts (SB3 would train past it); each env gets one evaluation schedule for every algorithm, which, where not
+given, costs at most 25% of the training steps (:func:`~sb3_meso.experiments.grid.plan_grid`).
 
-    sb3-meso compare --algos meso sac td3 ppo --envs Pendulum-v1 --seeds 0 1 2 \\
-        --n-timesteps 10000 --eval-freq 1000 --results-dir benchmarks/results/my-grid
+Example (12288 steps: three of PPO's 4 x 1024-step rollouts on Pendulum-v1; the zoo's TD3 starts learning at 10000)::
+
+    sb3-meso compare --algos meso sac td3 ppo --envs Pendulum-v1 --seeds 0 1 2 --n-timesteps 12288 \\
+        --hyperparams td3:learning_starts=1000 --results-dir benchmarks/results/my-grid
 """
 
 from __future__ import annotations
@@ -28,21 +33,24 @@ from typing import NoReturn
 from rich.console import Console
 from rich.markup import escape
 
-from sb3_meso.experiments.backends import BackendUnavailable, available_cores, run_grid
+from sb3_meso.experiments.backends import DASK_CHECKPOINTS_DIR, BackendUnavailable, available_cores, run_grid
 from sb3_meso.experiments.grid import (
     DEFAULT_ALGOS,
     DEFAULT_CHECKPOINT_FREQ,
     DEFAULT_ENVS,
     DEFAULT_EVAL_FREQ,
+    DEFAULT_N_EVAL_EPISODES,
     EVALUATIONS_PER_SHORT_RUN,
+    MAX_EVAL_SHARE,
+    MIN_EVALUATIONS,
     GridError,
     build_grid,
     check_counts,
-    eval_freq_per_env,
     parse_algo_seeds,
     parse_hyperparams,
     parse_per_env,
     parse_variants,
+    plan_grid,
     validate_grid,
 )
 from sb3_meso.experiments.store import LOG_FILE, ResultsFolderBusy, ResultsFolderUnusable, ResultsStore
@@ -76,10 +84,18 @@ def make_parser() -> argparse.ArgumentParser:
         "--eval-freq",
         nargs="+",
         metavar="N|ENV=N",
-        help=f"evaluation interval in env steps (default: {DEFAULT_EVAL_FREQ}, or about {EVALUATIONS_PER_SHORT_RUN} "
-        "evaluations where that exceeds the budget)",
+        help=f"evaluation interval in env steps, the same for every algorithm (default: {DEFAULT_EVAL_FREQ}, or about "
+        f"{EVALUATIONS_PER_SHORT_RUN} evaluations on a shorter budget, made longer where evaluation would cost more than "
+        f"{MAX_EVAL_SHARE:.0%}% of the training steps, each episode counted at the env's step limit)",
     )
-    parser.add_argument("--n-eval-episodes", type=int, default=5, help="episodes per evaluation (default: %(default)s)")
+    parser.add_argument(
+        "--n-eval-episodes",
+        type=int,
+        default=None,
+        help=f"episodes per evaluation (default: {DEFAULT_N_EVAL_EPISODES}, fewer, down to 1, where fewer than "
+        f"{MIN_EVALUATIONS} evaluations would fit in {MAX_EVAL_SHARE:.0%}% of the training steps); given values are used "
+        "as given, and the log says what evaluation costs",
+    )
     parser.add_argument(
         "--hyperparams",
         nargs="+",
@@ -92,6 +108,12 @@ def make_parser() -> argparse.ArgumentParser:
         metavar="NAME=ALGO:KEY=VALUE",
         help="also run a variant NAME of ALGO with KEY changed, e.g. meso-pathwise=meso:forward_kl_gradient=pathwise "
         "(repeat with the same NAME to change several keys); it has ALGO's --hyperparams plus its own",
+    )
+    parser.add_argument(
+        "--allow-untrained",
+        action="store_true",
+        help="run the runs that cannot train within their budget (an off-policy learning_starts at or above it, a "
+        "rollout longer than it), which are otherwise refused before any run starts",
     )
     parser.add_argument("--results-dir", default="benchmarks/results/grid", help="output folder (default: %(default)s)")
     parser.add_argument("--n-workers", type=int, default=None, help="parallel runs (default: one per core)")
@@ -110,7 +132,14 @@ def make_parser() -> argparse.ArgumentParser:
         type=int,
         default=DEFAULT_CHECKPOINT_FREQ,
         help="environment steps between each run's exact checkpoints, from which a killed run resumes (0: none; "
-        "default: %(default)s; local backend only)",
+        "default: %(default)s)",
+    )
+    parser.add_argument(
+        "--checkpoint-dir",
+        default=None,
+        help="dask: a folder every worker can read and write (a shared file system) for the runs' checkpoints; a "
+        "run whose worker died resumes there on the next worker (default with a LocalCluster: "
+        f"RESULTS_DIR/{DASK_CHECKPOINTS_DIR}; with --scheduler-address and no --checkpoint-dir: no checkpoints)",
     )
     return parser
 
@@ -127,8 +156,9 @@ def main(argv: list[str] | None = None) -> None:
     """
     Entry point of ``sb3-meso compare`` / ``python -m sb3_meso.experiments.compare``; exits with status 1 if a run
     failed (or the grid stopped because the results folder could no longer be written), 2 if the command cannot be
-    run as given (bad arguments, a results folder that is busy, unusable, or holds runs of its cells with other
-    settings: nothing was run), 130 if interrupted (SIGINT or SIGTERM).
+    run as given (bad arguments, runs that cannot train within their budget or would train past it, a results folder
+    that is busy, unusable, or holds runs of its cells with other settings: nothing was run), 130 if interrupted
+    (SIGINT or SIGTERM).
 
     :param argv: command-line arguments (default: ``sys.argv[1:]``)
     """
@@ -153,18 +183,26 @@ def main(argv: list[str] | None = None) -> None:
             envs=args.envs,
             seeds=parse_algo_seeds(args.algo_seeds, [*args.algos, *variants], args.seeds),
             n_timesteps=n_timesteps,
-            eval_freq=eval_freq_per_env(args.eval_freq, args.envs, n_timesteps),
-            n_eval_episodes=args.n_eval_episodes,
+            eval_freq=dict.fromkeys(args.envs, DEFAULT_EVAL_FREQ),  # plan_grid gives each env its schedule
+            n_eval_episodes=args.n_eval_episodes or DEFAULT_N_EVAL_EPISODES,
             n_threads=n_threads,
             hyperparams=hyperparams,
             save_model=not args.no_save_models,
             tensorboard=args.tensorboard,
             device=args.device,
             variants=variants,
-            checkpoint_freq=args.checkpoint_freq if args.backend == "local" else 0,
+            checkpoint_freq=args.checkpoint_freq,
         )
+        plan = plan_grid(specs, args.envs, args.eval_freq, args.n_eval_episodes, args.allow_untrained)
     except GridError as error:
         _refuse(console, [str(error)])
+    if plan.refusals:
+        _refuse(console, plan.refusals)
+    specs = plan.specs
+    for warning in plan.warnings:
+        console.print(f"[yellow]warning[/yellow]: {escape(warning)}", highlight=False)
+    for env, evaluation in plan.evaluations.items():
+        console.print(evaluation.describe(env), highlight=False, markup=False)
     console.print(
         f"{len(specs)} runs ({len(args.algos) + len(variants)} algos and variants x {len(args.envs)} envs x seeds), "
         f"backend {args.backend}, "
@@ -172,7 +210,9 @@ def main(argv: list[str] | None = None) -> None:
         highlight=False,
     )
     try:
-        summary = run_grid(specs, args.results_dir, n_workers, args.backend, args.scheduler_address, console)
+        summary = run_grid(
+            specs, args.results_dir, n_workers, args.backend, args.scheduler_address, console, args.checkpoint_dir
+        )
     except (ResultsFolderBusy, ResultsFolderUnusable, GridError) as error:
         _refuse(console, [str(error)])
     except BackendUnavailable as error:

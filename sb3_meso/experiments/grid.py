@@ -1,5 +1,7 @@
 """
-The grid of ``sb3-meso compare``: its arguments parsed and checked before any run starts, its runs, and their cost.
+The grid of ``sb3-meso compare``: its arguments parsed and checked before any run starts, its runs, and their cost;
+the runs checked against the hyperparameters they will use (each trains, and stops at its budget), and each env's
+evaluation schedule, the same for every algorithm and kept to a share of the training steps (:func:`plan_grid`).
 
 A wrong argument raises :class:`GridError` (:func:`validate_grid` lists every problem instead); the command line
 (:mod:`sb3_meso.experiments.compare`) turns these into its messages and exit statuses.
@@ -7,17 +9,18 @@ A wrong argument raises :class:`GridError` (:func:`validate_grid` lists every pr
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
 import inspect
 import math
 import re
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import yaml
-from rich.console import Console
 
-from sb3_meso.experiments.runner import RunSpec
+from sb3_meso.experiments.runner import RunSpec, zoo_hyperparams
 
 DEFAULT_ALGOS = ("meso", "sac", "td3", "ppo")
 DEFAULT_ENVS = ("Pendulum-v1",)
@@ -27,6 +30,12 @@ DEFAULT_EVAL_FREQ = 10_000
 DEFAULT_CHECKPOINT_FREQ = 10_000
 # Evaluations per run when --eval-freq is not given and its default exceeds a budget
 EVALUATIONS_PER_SHORT_RUN = 20
+DEFAULT_N_EVAL_EPISODES = 5
+# An automatic evaluation schedule costs at most this share of a run's training steps, each evaluation episode
+# counted at the env's step limit (its most)
+MAX_EVAL_SHARE = 0.25
+# Evaluations (step 0 and the end included) an automatic schedule keeps before it runs fewer episodes per evaluation
+MIN_EVALUATIONS = 5
 ON_POLICY_ALGOS = frozenset({"ppo", "a2c", "trpo", "ars", "ppo_lstm"})
 # A variant's name is a folder of the results layout: one plain component, never "." or ".."
 VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
@@ -52,6 +61,18 @@ ZOO_KEYS = frozenset(
 
 class GridError(ValueError):
     """A grid argument that cannot be used, or a grid that a results folder refuses."""
+
+
+def did_you_mean(word: str, choices: Iterable[str]) -> str:
+    """
+    The closest of ``choices`` to a mistyped ``word``, as a hint to append to a message.
+
+    :param word: what was given
+    :param choices: what it could have been
+    :return: ``" (did you mean 'x'?)"``, or ``""`` where nothing is close
+    """
+    matches = difflib.get_close_matches(word, sorted(set(choices)), n=1)
+    return f" (did you mean {matches[0]!r}?)" if matches else ""
 
 
 def parse_per_env(
@@ -103,8 +124,13 @@ def parse_algo_seeds(values: Sequence[str] | None, algos: Sequence[str], seeds: 
     result = {algo: list(seeds) for algo in algos}
     for item in values or ():
         algo, sep, seed_list = item.partition("=")
-        if not sep or algo not in result:
-            raise GridError(f"--algo-seeds: {item!r} is not ALGO=S1,S2,... with ALGO one of --algos {list(algos)}")
+        if not sep:
+            raise GridError(f"--algo-seeds: {item!r} is not ALGO=S1,S2,... (no =)")
+        if algo not in result:
+            raise GridError(
+                f"--algo-seeds: {item!r} is for {algo!r}, not one of --algos or --variant {list(algos)}"
+                f"{did_you_mean(algo, algos)}"
+            )
         try:
             result[algo] = [int(s) for s in seed_list.split(",") if s]
         except ValueError:
@@ -148,14 +174,31 @@ def parse_hyperparams(
         algo, _, _ = item.partition(":")
         parsed = _parse_override(item, "--hyperparams", item)
         if isinstance(parsed, str) or algo not in result:
-            other = f"--hyperparams: {item!r} is for {algo!r}, not one of --algos {list(algos)}"
-            message = parsed if isinstance(parsed, str) else other
+            message = parsed if isinstance(parsed, str) else _not_in_algos(item, algo, algos)
             if errors is None:
                 raise GridError(message)
             errors.append(message)
         else:
             result[algo].update(parsed)
     return result
+
+
+def _not_in_algos(item: str, algo: str, algos: Sequence[str]) -> str:
+    """
+    Why an override ``ALGO:KEY=VALUE`` whose ``ALGO`` is not in ``--algos`` is refused: a known algorithm that
+    ``--algos`` leaves out (perhaps mistyped there), or an unknown name (perhaps mistyped here).
+
+    :param item: the override
+    :param algo: its ``ALGO``
+    :param algos: the grid's algorithms
+    :return: the message
+    """
+    known = _algorithm_classes()
+    if algo in known:
+        typos = [name for name in algos if name not in known and did_you_mean(name, [algo])]
+        typo = f" ({typos[0]!r} there looks like a typo of {algo!r})" if typos else f": add {algo} to --algos"
+        return f"--hyperparams: {item!r} is for {algo}, which is not in --algos {list(algos)}{typo}"
+    return f"--hyperparams: {item!r} is for {algo!r}, not one of --algos {list(algos)}{did_you_mean(algo, [*algos, *known])}"
 
 
 def _parse_override(override: str, option: str, item: str) -> dict[str, Any] | str:
@@ -268,7 +311,8 @@ def validate_grid(
     variants = variants or {}
     for option, algo in [*(("--algos", a) for a in algos), *(("--variant", a) for a, _ in variants.values())]:
         if algo not in classes:
-            errors.append(f"{option}: unknown algorithm {algo!r} (known: {', '.join(sorted(classes))})")
+            hint = did_you_mean(algo, classes)
+            errors.append(f"{option}: unknown algorithm {algo!r}{hint}; known: {', '.join(sorted(classes))}")
     known = {name.lower() for name in classes}
     for name, (algo, _) in variants.items():
         # "sac=meso:beta=0" would label MeSO runs "sac" in the results and the report
@@ -283,36 +327,410 @@ def validate_grid(
         unknown = sorted(set(overrides) - accepted - ZOO_KEYS)
         if unknown:
             which = label if label == algo else f"{label} ({algo})"
-            errors.append(f"--hyperparams: {which} does not take {', '.join(map(repr, unknown))}")
+            keys = ", ".join(f"{key!r}{did_you_mean(key, accepted | ZOO_KEYS)}" for key in unknown)
+            errors.append(f"--hyperparams: {which} does not take {keys}")
         check = getattr(classes[algo], "check_parameters", None)
         if check is not None:
             errors += [f"--hyperparams: {label}: {message}" for message in check(**overrides)]
     return sorted(set(errors), key=errors.index)
 
 
-def eval_freq_per_env(
-    values: Sequence[str] | None, envs: Sequence[str], n_timesteps: dict[str, int], console: Console | None = None
-) -> dict[str, int]:
+def cell_hyperparams(specs: Sequence[RunSpec]) -> dict[tuple[str, str], tuple[RunSpec, dict[str, Any]]]:
     """
-    ``--eval-freq`` per env. Where the option is not given and its default exceeds a budget, an interval that gives
-    about ``EVALUATIONS_PER_SHORT_RUN`` evaluations is used instead, so short grids still draw curves; where a given
-    interval exceeds a budget, a warning says that only the final evaluation will be made.
+    The hyperparameters each cell (algorithm or variant x env) of a grid will train with, read from the zoo before
+    any run starts (:func:`~sb3_meso.experiments.runner.zoo_hyperparams`; the seeds of a cell share them).
+
+    :param specs: the grid's runs
+    :return: ``{(label, env_id): (a run of the cell, its hyperparameters)}``, without the cells whose hyperparameters
+        the zoo cannot find (their runs fail, saying why)
     """
-    eval_freq = parse_per_env(values, envs, DEFAULT_EVAL_FREQ, "--eval-freq", minimum=1)
-    for env in envs:
-        budget = n_timesteps[env]
-        if not budget or eval_freq[env] <= budget:
+    cells: dict[tuple[str, str], tuple[RunSpec, dict[str, Any]]] = {}
+    read: set[tuple[str, str]] = set()
+    for spec in specs:
+        if (spec.label, spec.env_id) in read:
             continue
-        if values:
-            message = f"--eval-freq {eval_freq[env]} exceeds the {budget}-step budget of {env}: only the final evaluation"
-        else:
-            eval_freq[env] = max(1, budget // EVALUATIONS_PER_SHORT_RUN)
-            message = (
-                f"the default --eval-freq {DEFAULT_EVAL_FREQ} exceeds the {budget}-step budget of {env}: "
-                f"evaluating every {eval_freq[env]} steps instead"
+        read.add((spec.label, spec.env_id))
+        hyperparams = zoo_hyperparams(spec)
+        if hyperparams is not None:
+            cells[spec.label, spec.env_id] = (spec, hyperparams)
+    return cells
+
+
+def run_budget(spec: RunSpec, hyperparams: dict[str, Any]) -> int:
+    """
+    :param spec: a run
+    :param hyperparams: its hyperparameters (:func:`cell_hyperparams`)
+    :return: the environment steps it is to train: its ``n_timesteps``, or its hyperparameter file's (0 if neither)
+    """
+    try:
+        return spec.n_timesteps or int(float(hyperparams.get("n_timesteps", 0)))
+    except (TypeError, ValueError):
+        return 0
+
+
+def _setting(algo_class: type, hyperparams: dict[str, Any], key: str) -> Any:
+    """A hyperparameter of a run: its value in ``hyperparams``, or the algorithm's default."""
+    if key in hyperparams:
+        return hyperparams[key]
+    parameter = inspect.signature(algo_class.__init__).parameters.get(key)
+    return None if parameter is None or parameter.default is inspect.Parameter.empty else parameter.default
+
+
+def _steps_per_collection(algo_class: type, hyperparams: dict[str, Any]) -> tuple[int, str] | None:
+    """
+    The environment steps a run collects between two updates, which SB3 completes even past the budget, with how
+    they come about: an on-policy rollout (``n_steps`` x ``n_envs``), or an off-policy ``train_freq`` in steps
+    times ``n_envs``.
+
+    :return: ``(steps, explanation)``, or ``None`` where it is not a fixed number of steps (a ``train_freq`` in
+        episodes, an algorithm that is neither on- nor off-policy)
+    """
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+
+    n_envs = int(hyperparams.get("n_envs", 1))
+    if issubclass(algo_class, OnPolicyAlgorithm):
+        n_steps = int(_setting(algo_class, hyperparams, "n_steps"))
+        return n_steps * n_envs, f"its rollouts are n_steps {n_steps} x n_envs {n_envs} = {n_steps * n_envs} steps"
+    if issubclass(algo_class, OffPolicyAlgorithm):
+        train_freq = _setting(algo_class, hyperparams, "train_freq")
+        frequency, unit = (train_freq, "step") if isinstance(train_freq, int) else tuple(train_freq)
+        if unit != "step" or frequency * n_envs == 1:
+            return None
+        return frequency * n_envs, (
+            f"it collects train_freq {frequency} x n_envs {n_envs} = {frequency * n_envs} steps between updates"
+        )
+    return None
+
+
+def _rollout_fix(label: str, algo: str, key: str, value: int) -> str:
+    """The option that sets one hyperparameter of a cell: ``--hyperparams`` for an algorithm, ``--variant`` for a variant."""
+    return f"--hyperparams {algo}:{key}={value}" if label == algo else f"--variant {label}={algo}:{key}={value}"
+
+
+def _n_steps_dividing(budget: int, n_envs: int, n_steps: int) -> int | None:
+    """The ``n_steps`` closest to ``n_steps`` whose rollout (``n_steps * n_envs``) divides ``budget``, if one does."""
+    if budget % n_envs:
+        return None
+    per_env = budget // n_envs
+    divisors = [d for d in range(1, math.isqrt(per_env) + 1) if per_env % d == 0]
+    candidates = {*divisors, *(per_env // d for d in divisors)}
+    return min(candidates, key=lambda d: (abs(d - n_steps), -d))
+
+
+def check_training(
+    specs: Sequence[RunSpec],
+    cells: dict[tuple[str, str], tuple[RunSpec, dict[str, Any]]],
+    allow_untrained: bool = False,
+) -> tuple[list[str], list[str]]:
+    """
+    What keeps a grid's runs from training within their budget, found from their hyperparameters before any run
+    starts, so that every algorithm of a grid trains, stops at its budget, and is evaluated at the same steps:
+
+    - a run that cannot train within its budget: an off-policy ``learning_starts`` at or above the budget (no
+      gradient step), or a rollout (on-policy ``n_steps`` x ``n_envs``, off-policy ``train_freq`` x ``n_envs``)
+      longer than the budget (SB3 completes it, past the budget, before the first update). ``allow_untrained``
+      runs it anyway, with a warning;
+    - a budget that is not a multiple of the run's rollout: SB3 completes the last rollout, training past the
+      budget.
+
+    :param specs: the grid's runs
+    :param cells: their hyperparameters (:func:`cell_hyperparams`)
+    :param allow_untrained: run the runs that cannot train (a warning instead of a refusal)
+    :return: ``(refusals, warnings)``: one message per cell (algorithm or variant x env) of each
+    """
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+
+    classes = _algorithm_classes()
+    n_envs_in_grid = len({spec.env_id for spec in specs})
+    refusals: list[str] = []
+    warnings: list[str] = []
+    for (label, env), (spec, hyperparams) in cells.items():
+        budget = run_budget(spec, hyperparams)
+        algo_class = classes.get(spec.algo)
+        if not budget or algo_class is None:
+            continue
+        run = f"{label} on {env}"
+
+        def budget_option(steps: int, env: str = env) -> str:
+            return f"--n-timesteps {steps}" if n_envs_in_grid == 1 else f"--n-timesteps {env}={steps}"
+
+        untrained = None
+        learning_starts = _setting(algo_class, hyperparams, "learning_starts")
+        collection = _steps_per_collection(algo_class, hyperparams)
+        n_envs = int(hyperparams.get("n_envs", 1))
+        n_steps = None  # an on-policy n_steps whose rollouts divide the budget, to suggest
+        if collection is not None and issubclass(algo_class, OnPolicyAlgorithm):
+            n_steps = _n_steps_dividing(budget, n_envs, int(_setting(algo_class, hyperparams, "n_steps")))
+        if issubclass(algo_class, OffPolicyAlgorithm) and learning_starts is not None and learning_starts >= budget:
+            learning_starts = int(learning_starts)
+            untrained = (
+                f"{run} cannot train within its budget: its learning_starts is {learning_starts}, not below its "
+                f"{budget}-step budget, so it makes no gradient step; lower it "
+                f"({_rollout_fix(label, spec.algo, 'learning_starts', max(1, budget // 10))}), give a larger budget "
+                f"({budget_option(2 * learning_starts)})"
             )
-        (console or Console(stderr=True)).print(f"[yellow]warning[/yellow]: {message}", highlight=False, soft_wrap=True)
-    return eval_freq
+        elif collection is not None and collection[0] > budget:
+            steps, how = collection
+            fix = f"shorten its rollouts ({_rollout_fix(label, spec.algo, 'n_steps', n_steps)}), " if n_steps else ""
+            untrained = (
+                f"{run} cannot train within its budget: {how}, longer than its {budget}-step budget, and SB3 updates "
+                f"only after a whole one (it would run {steps} steps); {fix}give a budget of a whole number of them "
+                f"({budget_option(steps)})"
+            )
+        if collection is not None and collection[0] <= budget and budget % collection[0]:
+            steps, how = collection
+            below, above = budget // steps * steps, -(-budget // steps) * steps
+            fix = f", or rollouts that divide it ({_rollout_fix(label, spec.algo, 'n_steps', n_steps)})" if n_steps else ""
+            options = f"the nearest are {below} and {above}: {budget_option(below)} or {budget_option(above)}"
+            if spec.n_timesteps:
+                refusals.append(
+                    f"{run} would train past its budget: {how}, and SB3 completes the last one, so its {budget}-step "
+                    f"budget would become {above} steps; give a budget that is a multiple of {steps} ({options}){fix}"
+                )
+            else:  # the zoo's own budget, which the zoo trains past as well
+                warnings.append(
+                    f"{run} trains {above} steps, past the zoo's {budget}-step budget: {how}, and SB3 completes the "
+                    f"last one; to stop it at a budget, give one that is a multiple of {steps} ({options}){fix}"
+                )
+        if untrained is not None:
+            if allow_untrained:
+                warnings.append(f"{untrained.replace(' cannot train', ' will not train', 1)}; run anyway (--allow-untrained)")
+            else:
+                refusals.append(f"{untrained}, or run it anyway (--allow-untrained)")
+    return refusals, warnings
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationPlan:
+    """
+    When the runs of one env are evaluated, the same for every algorithm and variant of the grid.
+
+    :param eval_freq: environment steps between evaluations (after the one at step 0; one more at the end)
+    :param n_eval_episodes: episodes per evaluation
+    :param budget: the shortest training budget of the env's runs (0: not known)
+    :param episode_steps: the env's step limit, what an evaluation episode costs at most (``None``: no limit)
+    :param chosen: what was chosen automatically: ``"eval_freq"``, ``"n_eval_episodes"``, both or neither
+    :param budgets_differ: the env's runs have budgets longer than ``budget`` too (evaluated at the same steps,
+        up to their own end)
+    """
+
+    eval_freq: int
+    n_eval_episodes: int
+    budget: int
+    episode_steps: int | None
+    chosen: frozenset[str] = frozenset()
+    budgets_differ: bool = False
+
+    @property
+    def n_evaluations(self) -> int:
+        """Evaluations of a run of ``budget`` steps: at step 0, every ``eval_freq`` steps, and at the end."""
+        return 1 + math.ceil(self.budget / self.eval_freq) if self.budget else 0
+
+    @property
+    def eval_steps(self) -> int | None:
+        """Environment steps the evaluations take at most (``None``: not known)."""
+        if not self.budget or not self.episode_steps:
+            return None
+        return self.n_evaluations * self.n_eval_episodes * self.episode_steps
+
+    @property
+    def share(self) -> float | None:
+        """``eval_steps`` over the training steps (``None``: not known)."""
+        return None if self.eval_steps is None else self.eval_steps / self.budget
+
+    def describe(self, env_id: str) -> str:
+        """:return: one line: the schedule, its cost and share, and how it was chosen."""
+        if self.chosen:
+            how = f"{' and '.join(sorted(self.chosen))} chosen to keep evaluation to at most {MAX_EVAL_SHARE:.0%}"
+        else:
+            how = "--eval-freq and --n-eval-episodes as given"
+        episodes = f"{self.n_eval_episodes} episode{'s' if self.n_eval_episodes != 1 else ''}"
+        line = f"evaluation on {env_id}: every {self.eval_freq} steps, {episodes} each"
+        if self.eval_steps is None:
+            unknown = "the env has no step limit" if self.budget else "the budget is the zoo's, not known here"
+            return f"{line} ({how}; its cost is not known: {unknown})"
+        return (
+            f"{line}: {self.n_evaluations} evaluations, at most {self.eval_steps} env steps, {self.share:.0%} of the "
+            f"{self.budget} training steps{' of its shortest run' if self.budgets_differ else ''} ({how})"
+        )
+
+
+def _round_interval(minimum: int, multiple: int) -> int:
+    """The smallest interval >= ``minimum`` with two significant digits that is a multiple of ``multiple``."""
+    magnitude = 10 ** max(0, len(str(minimum)) - 2)
+    step = math.lcm(magnitude, multiple)
+    return -(-minimum // step) * step
+
+
+def plan_evaluations(
+    eval_freq: Sequence[str] | None,
+    n_eval_episodes: int | None,
+    envs: Sequence[str],
+    budgets: dict[str, int],
+    episode_steps: dict[str, int | None],
+    n_envs: dict[str, dict[str, int]] | None = None,
+) -> dict[str, EvaluationPlan]:
+    """
+    The evaluation schedule of each env, the same for all its runs: what is given (``--eval-freq``,
+    ``--n-eval-episodes``) is used as given; what is not is chosen so that evaluation costs at most
+    ``MAX_EVAL_SHARE`` (25%) of the training steps, each episode counted at the env's step limit:
+
+    - the interval: ``DEFAULT_EVAL_FREQ``, or about ``EVALUATIONS_PER_SHORT_RUN`` evaluations on a shorter budget,
+      made longer where that costs more than the share (a round number, and a multiple of the ``n_envs`` of the
+      env's runs, so that each algorithm is evaluated at the same steps);
+    - the episodes: ``DEFAULT_N_EVAL_EPISODES``, fewer (down to 1) where fewer than ``MIN_EVALUATIONS``
+      evaluations would fit the share.
+
+    On a budget too short for even one episode at the start and one at the end within the share, the schedule is
+    those two evaluations of one episode.
+
+    :param eval_freq: ``--eval-freq`` items (``None``: not given)
+    :param n_eval_episodes: ``--n-eval-episodes`` (``None``: not given)
+    :param envs: the grid's environments
+    :param budgets: the shortest training budget of each env's runs (0: not known)
+    :param episode_steps: each env's step limit (``None``: none)
+    :param n_envs: ``{env: {algorithm or variant: n_envs}}`` of the grid's runs (default: 1 each)
+    :return: ``{env: plan}``
+    :raises GridError: an ``--eval-freq`` item is not ``N`` or ``ENV=N``
+    """
+    parsed = parse_per_env(eval_freq, envs, DEFAULT_EVAL_FREQ, "--eval-freq", minimum=1)
+    # an item N gives every env its interval, ENV=N one env
+    named = {item.rpartition("=")[0] for item in eval_freq or ()}
+    given = {env: parsed[env] for env in envs if "" in named or env in named}
+    plans = {}
+    for env in envs:
+        budget, limit = budgets.get(env, 0), episode_steps.get(env)
+        multiple = math.lcm(1, *(n_envs or {}).get(env, {}).values())
+        episodes = n_eval_episodes or DEFAULT_N_EVAL_EPISODES
+        if env in given:
+            freq = given[env]
+        elif budget and budget < DEFAULT_EVAL_FREQ:
+            freq = _round_interval(max(1, budget // EVALUATIONS_PER_SHORT_RUN), multiple)
+        else:
+            freq = _round_interval(DEFAULT_EVAL_FREQ, multiple)
+        chosen = {name for name, value in (("eval_freq", env in given), ("n_eval_episodes", n_eval_episodes)) if not value}
+        plan = EvaluationPlan(freq, episodes, budget, limit)
+        if chosen and budget and limit and plan.share is not None and plan.share > MAX_EVAL_SHARE:
+            allowed = int(MAX_EVAL_SHARE * budget) // limit  # evaluation episodes within the share
+            if "eval_freq" in chosen:
+                if "n_eval_episodes" in chosen:
+                    episodes = max(1, min(episodes, allowed // MIN_EVALUATIONS))
+                most = allowed // episodes  # evaluations within the share
+                freq = budget if most <= 2 else min(budget, _round_interval(math.ceil(budget / (most - 1)), multiple))
+            else:
+                episodes = max(1, min(episodes, allowed // plan.n_evaluations))
+        plans[env] = EvaluationPlan(freq, episodes, budget, limit, frozenset(chosen))
+    return plans
+
+
+def evaluation_warnings(plans: dict[str, EvaluationPlan], n_envs: dict[str, dict[str, int]] | None = None) -> list[str]:
+    """
+    What is unusual about an evaluation schedule: evaluation costing more than ``MAX_EVAL_SHARE`` of the training
+    steps, an interval longer than the budget, or one that a run stepping several envs at once cannot meet exactly.
+
+    :param plans: the schedules (:func:`plan_evaluations`)
+    :param n_envs: ``{env: {algorithm or variant: n_envs}}`` of the grid's runs
+    :return: one message per problem
+    """
+    warnings = []
+    for env, plan in plans.items():
+        if plan.share is not None and plan.share > MAX_EVAL_SHARE:
+            if plan.chosen:
+                why = "even one episode at the start and one at the end cost more on so short a budget"
+            else:
+                why = "fewer episodes (--n-eval-episodes) or a longer interval (--eval-freq) cost less"
+            warnings.append(
+                f"evaluation on {env} costs {plan.share:.0%} of the {plan.budget} training steps, above "
+                f"{MAX_EVAL_SHARE:.0%}: {why}"
+            )
+        if plan.budget and plan.eval_freq > plan.budget:
+            warnings.append(
+                f"--eval-freq {plan.eval_freq} exceeds the {plan.budget}-step budget of {env}: only the evaluations at "
+                "the start and the final one"
+            )
+        for label, count in sorted((n_envs or {}).get(env, {}).items()):
+            if count > 1 and plan.eval_freq % count:
+                warnings.append(
+                    f"--eval-freq {plan.eval_freq} on {env} is not a multiple of n_envs {count} of {label}, which steps "
+                    f"{count} envs at once: {label} is evaluated at its first step at or after each multiple of "
+                    f"{plan.eval_freq}, the others at the multiple"
+                )
+    return warnings
+
+
+def episode_step_limits(envs: Sequence[str]) -> dict[str, int | None]:
+    """
+    :param envs: registered environment ids
+    :return: each env's step limit (its registration's ``max_episode_steps``; ``None``: none)
+    """
+    import gymnasium as gym
+
+    return {env: gym.spec(env).max_episode_steps for env in envs}
+
+
+@dataclasses.dataclass(frozen=True)
+class GridPlan:
+    """
+    A grid checked against the hyperparameters its runs will use (:func:`plan_grid`).
+
+    :param specs: the runs, with their env's evaluation schedule
+    :param evaluations: each env's evaluation schedule
+    :param refusals: why the grid cannot run as given (empty when it can)
+    :param warnings: what is unusual about it, and runs anyway
+    """
+
+    specs: list[RunSpec]
+    evaluations: dict[str, EvaluationPlan]
+    refusals: list[str]
+    warnings: list[str]
+
+
+def plan_grid(
+    specs: Sequence[RunSpec],
+    envs: Sequence[str],
+    eval_freq: Sequence[str] | None = None,
+    n_eval_episodes: int | None = None,
+    allow_untrained: bool = False,
+) -> GridPlan:
+    """
+    Check a grid against the hyperparameters its runs will use, before any run starts (:func:`check_training`),
+    and give each env its evaluation schedule (:func:`plan_evaluations`), the same for every algorithm.
+
+    :param specs: the grid's runs (:func:`build_grid`; their evaluation settings are replaced)
+    :param envs: the grid's environments
+    :param eval_freq: ``--eval-freq`` items (``None``: chosen)
+    :param n_eval_episodes: ``--n-eval-episodes`` (``None``: chosen)
+    :param allow_untrained: run the runs that cannot train within their budget (``--allow-untrained``)
+    :return: the runs, the schedules, the refusals and the warnings
+    :raises GridError: an ``--eval-freq`` item is not ``N`` or ``ENV=N``
+    """
+    parse_per_env(eval_freq, envs, DEFAULT_EVAL_FREQ, "--eval-freq", minimum=1)  # refused before the zoo is read
+    cells = cell_hyperparams(specs)
+    refusals, warnings = check_training(specs, cells, allow_untrained)
+    env_budgets: dict[str, set[int]] = {env: set() for env in envs}
+    n_envs: dict[str, dict[str, int]] = {env: {} for env in envs}
+    for (label, env), (spec, hyperparams) in cells.items():
+        if budget := run_budget(spec, hyperparams):
+            env_budgets[env].add(budget)
+        n_envs[env][label] = int(hyperparams.get("n_envs", 1))
+    for spec in specs:  # a run whose hyperparameters the zoo cannot find still has its given budget
+        if (spec.label, spec.env_id) not in cells and spec.n_timesteps:
+            env_budgets[spec.env_id].add(spec.n_timesteps)
+    budgets = {env: min(values) for env, values in env_budgets.items() if values}
+    evaluations = plan_evaluations(eval_freq, n_eval_episodes, envs, budgets, episode_step_limits(envs), n_envs)
+    evaluations = {
+        env: dataclasses.replace(plan, budgets_differ=len(env_budgets[env]) > 1) for env, plan in evaluations.items()
+    }
+    warnings += evaluation_warnings(evaluations, n_envs)
+    planned = [
+        dataclasses.replace(
+            spec, eval_freq=evaluations[spec.env_id].eval_freq, n_eval_episodes=evaluations[spec.env_id].n_eval_episodes
+        )
+        for spec in specs
+    ]
+    return GridPlan(planned, evaluations, refusals, warnings)
 
 
 def build_grid(
@@ -321,7 +739,7 @@ def build_grid(
     seeds: dict[str, list[int]],
     n_timesteps: dict[str, int],
     eval_freq: dict[str, int],
-    n_eval_episodes: int = 5,
+    n_eval_episodes: int | dict[str, int] = DEFAULT_N_EVAL_EPISODES,
     n_threads: int = 1,
     hyperparams: dict[str, dict[str, Any]] | None = None,
     save_model: bool = True,
@@ -338,7 +756,7 @@ def build_grid(
     :param seeds: seeds per algorithm
     :param n_timesteps: training budget per env (0 = the zoo's)
     :param eval_freq: evaluation interval per env, in env steps
-    :param n_eval_episodes: episodes per evaluation
+    :param n_eval_episodes: episodes per evaluation, for every env or per env
     :param n_threads: torch threads per run
     :param hyperparams: overrides per algorithm
     :param save_model: save each trained model
@@ -363,7 +781,7 @@ def build_grid(
             seed=seed,
             n_timesteps=n_timesteps[env],
             eval_freq=eval_freq[env],
-            n_eval_episodes=n_eval_episodes,
+            n_eval_episodes=n_eval_episodes[env] if isinstance(n_eval_episodes, dict) else n_eval_episodes,
             n_threads=n_threads,
             hyperparams=tuple(sorted(overrides.items())),
             save_model=save_model,
