@@ -873,9 +873,21 @@ def _plot_profiles(matrices: dict[str, np.ndarray], colors: dict[str, Any], n_ta
         ax.legend(fontsize="small")
         note = _aggregate_band_note([m.shape[0] for m in matrices.values()])
     else:
-        ax.text(0.5, 0.5, "no algorithm with runs on every task", ha="center", va="center", transform=ax.transAxes)
-        note = "no data"
-    title = f"Performance profiles over {n_tasks} task{'s' * (n_tasks > 1)}, all runs pooled ({note})"
+        note = _mark_no_data(ax)
+    _finish_aggregate_figure(fig, ax, f"Performance profiles over {_tasks(n_tasks)}, all runs pooled ({note})", path)
+
+
+def _mark_no_data(ax: Any) -> str:
+    """Say on an aggregate figure's axes that it has nothing to draw; return the title's note."""
+    ax.text(0.5, 0.5, "no algorithm with runs on every task", ha="center", va="center", transform=ax.transAxes)
+    return "no data"
+
+
+def _tasks(n_tasks: int) -> str:
+    return f"{n_tasks} task{'s' * (n_tasks > 1)}"
+
+
+def _finish_aggregate_figure(fig: Any, ax: Any, title: str, path: Path) -> None:
     ax.set_title(textwrap.fill(title, width=AGGREGATE_TITLE_WIDTH), fontsize=10)
     fig.tight_layout()
     _save_figure(fig, path)
@@ -913,12 +925,9 @@ def _plot_sample_efficiency(
         ax.xaxis.set_major_formatter(EngFormatter())
         note = _aggregate_band_note([curve[4] for curve in curves.values()])
     else:
-        ax.text(0.5, 0.5, "no algorithm with runs on every task", ha="center", va="center", transform=ax.transAxes)
-        note = "no data"
-    title = f"Sample efficiency: IQM of normalised return over {n_tasks} task{'s' * (n_tasks > 1)} ({note})"
-    ax.set_title(textwrap.fill(title, width=AGGREGATE_TITLE_WIDTH), fontsize=10)
-    fig.tight_layout()
-    _save_figure(fig, path)
+        note = _mark_no_data(ax)
+    title = f"Sample efficiency: IQM of normalised return over {_tasks(n_tasks)} ({note})"
+    _finish_aggregate_figure(fig, ax, title, path)
 
 
 def aggregate_lines(
