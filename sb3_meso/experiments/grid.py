@@ -542,7 +542,10 @@ class EvaluationPlan:
 
     def describe(self, env_id: str) -> str:
         """:return: one line: the schedule, its cost and share, and how it was chosen."""
-        if self.chosen:
+        if self.chosen and self.share is not None and self.share > MAX_EVAL_SHARE:
+            # even the fewest evaluations (at step 0 and the end, one episode) cost more on so short a budget
+            how = f"{' and '.join(sorted(self.chosen))} chosen as the least evaluation, still above {MAX_EVAL_SHARE:.0%}"
+        elif self.chosen:
             how = f"{' and '.join(sorted(self.chosen))} chosen to keep evaluation to at most {MAX_EVAL_SHARE:.0%}"
         else:
             how = "--eval-freq and --n-eval-episodes as given"
