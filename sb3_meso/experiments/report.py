@@ -98,14 +98,7 @@ def bootstrap_ci(values: Sequence[float]) -> tuple[float, float]:
         return math.nan, math.nan
     if np.ptp(x) == 0:
         return float(x[0]), float(x[0])
-    result = stats.bootstrap(
-        (x,),
-        np.mean,
-        confidence_level=CONFIDENCE_LEVEL,
-        n_resamples=N_RESAMPLES,
-        method="percentile",
-        rng=np.random.default_rng(BOOTSTRAP_SEED),
-    )
+    result = _bootstrap(x)
     return float(result.confidence_interval.low), float(result.confidence_interval.high)
 
 
@@ -119,7 +112,12 @@ def bootstrap_means(values: Sequence[float]) -> np.ndarray:
     x = np.asarray(values, dtype=np.float64)
     if np.ptp(x) == 0:
         return np.full(N_RESAMPLES, x[0])
-    result = stats.bootstrap(
+    return np.asarray(_bootstrap(x).bootstrap_distribution, dtype=np.float64)
+
+
+def _bootstrap(x: np.ndarray) -> Any:
+    """The percentile bootstrap of the mean of ``x`` that the CIs and the p-values share (fixed seed and resamples)."""
+    return stats.bootstrap(
         (x,),
         np.mean,
         confidence_level=CONFIDENCE_LEVEL,
@@ -127,7 +125,6 @@ def bootstrap_means(values: Sequence[float]) -> np.ndarray:
         method="percentile",
         rng=np.random.default_rng(BOOTSTRAP_SEED),
     )
-    return np.asarray(result.bootstrap_distribution, dtype=np.float64)
 
 
 def _percentile_interval(means: np.ndarray, confidence: float) -> tuple[float, float]:
