@@ -4,12 +4,14 @@ import os
 import shutil
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import torch as th
 from filelock import FileLock
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
+from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
 from sb3_meso.experiments import compare
 from sb3_meso.experiments.runner import FAIL_ENV_VAR
 from sb3_meso.experiments.store import RUN_FILE
@@ -156,3 +158,23 @@ def tiny_grid(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
         info = json.loads(done.read_text())
     info["first_info"] = {Path(k): v for k, v in info["first_info"].items()}
     return {**info, "dir": root / "results"}
+
+
+def write_run_folder(root: Path, info: dict, rows: list[dict], action_diffs: dict | None = None) -> Path:
+    """
+    A run folder of the results layout as a finished run leaves it: ``run.json`` (``info``), and, if given, one
+    evaluation every 100 steps (``rows``: each row's measures; step, wall time, episodes and their lengths are
+    filled in) and ``action_diffs.csv``.
+    """
+    run = root / info["env_id"] / info["algo"] / f"seed_{info['seed']}"
+    run.mkdir(parents=True)
+    (run / RUN_FILE).write_text(json.dumps(info))
+    if rows:
+        rows = [
+            {"timesteps": 100 * i, "wall_time_s": 1.0 + i, "n_episodes": 2, "std_return": 0.0, "mean_ep_length": 10, **row}
+            for i, row in enumerate(rows)
+        ]
+        pd.DataFrame(rows, columns=list(EVALUATION_FIELDS)).to_csv(run / EVALUATIONS_FILE, index=False)
+    if action_diffs is not None:
+        pd.DataFrame(action_diffs).to_csv(run / ACTION_DIFFS_FILE, index=False)
+    return run

@@ -5,7 +5,6 @@ Holm's correction, ranges below 5 seeds, runs that did not train.
 """
 
 import importlib.util
-import json
 import math
 import re
 from pathlib import Path
@@ -13,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import write_run_folder
 
-from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
 from sb3_meso.experiments import aggregate, report
 
 RETURN_CLAIM = "return at least the baseline's (Fig. 4)"
@@ -22,19 +21,11 @@ RETURN_CLAIM = "return at least the baseline's (Fig. 4)"
 
 def _write_run(root: Path, env: str, algo: str, seed: int, returns, **recorded) -> None:
     """A finished run whose evaluations at steps 0, 100, ... have ``returns``; ``recorded``: extra run.json keys."""
-    run = root / env / algo / f"seed_{seed}"
-    run.mkdir(parents=True)
     info = {"algo": algo, "env_id": env, "seed": seed, "status": "ok", "wall_time_s": 1.0}
     info["n_timesteps"] = 100 * (len(returns) - 1)
-    (run / "run.json").write_text(json.dumps({**info, **recorded}))
     rows = [
         {
-            "timesteps": 100 * i,
-            "wall_time_s": 1.0 + i,
-            "n_episodes": 2,
             "mean_return": ret,
-            "std_return": 0.0,
-            "mean_ep_length": 10,
             "action_smoothness": 0.1 + 0.01 * seed,
             "ctrl_reward": math.nan,
             "policy_std": 0.5,
@@ -42,8 +33,7 @@ def _write_run(root: Path, env: str, algo: str, seed: int, returns, **recorded) 
         }
         for i, ret in enumerate(returns)
     ]
-    pd.DataFrame(rows, columns=list(EVALUATION_FIELDS)).to_csv(run / EVALUATIONS_FILE, index=False)
-    pd.DataFrame({"timesteps": 100, "step": [1, 2], "d_0": [0.1, 0.2]}).to_csv(run / ACTION_DIFFS_FILE, index=False)
+    write_run_folder(root, {**info, **recorded}, rows, {"timesteps": 100, "step": [1, 2], "d_0": [0.1, 0.2]})
 
 
 @pytest.fixture

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import ALGOS, ENV, SEEDS, tiny_grid
+from conftest import ALGOS, ENV, SEEDS, tiny_grid, write_run_folder
 from scipy import stats
 
-from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
+from sb3_meso.callbacks import EVALUATIONS_FILE
 from sb3_meso.experiments import report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -73,36 +73,24 @@ def test_report_on_tiny_grid(tmp_path_factory, tmp_path):
 
 
 def _write_run(root: Path, env: str, algo: str, seed: int, returns, smoothness, ctrl, wall, status="ok"):
-    run = root / env / algo / f"seed_{seed}"
-    run.mkdir(parents=True)
     # The budget: the last evaluation's step (a finished run records it; without it a run cannot be verified)
     n_timesteps = 100 * max(len(returns) - 1, 1)
     info = {"algo": algo, "env_id": env, "seed": seed, "status": status, "wall_time_s": wall, "n_timesteps": n_timesteps}
     if status != "ok":
-        info["error"] = "RuntimeError: boom"
-    (run / "run.json").write_text(json.dumps(info))
-    if status != "ok":
+        write_run_folder(root, {**info, "error": "RuntimeError: boom"}, [])
         return
-    rows = []
-    for i, ret in enumerate(returns):
-        rows.append(
-            {
-                "timesteps": 100 * i,
-                "wall_time_s": 1.0 + i,
-                "n_episodes": 2,
-                "mean_return": ret,
-                "std_return": 0.0,
-                "mean_ep_length": 10,
-                "action_smoothness": smoothness[i],
-                "ctrl_reward": ctrl[i],
-                "policy_std": 0.5 - 0.1 * i if algo != "td3" else math.nan,
-                "q_min_mean": float(i + seed),
-            }
-        )
-    pd.DataFrame(rows, columns=list(EVALUATION_FIELDS)).to_csv(run / EVALUATIONS_FILE, index=False)
-    pd.DataFrame({"timesteps": 200, "step": [1, 2, 3], "d_0": [0.1, 0.2, 0.3], "d_1": [0.0, 0.5, 1.0]}).to_csv(
-        run / ACTION_DIFFS_FILE, index=False
-    )
+    rows = [
+        {
+            "mean_return": ret,
+            "action_smoothness": smoothness[i],
+            "ctrl_reward": ctrl[i],
+            "policy_std": 0.5 - 0.1 * i if algo != "td3" else math.nan,
+            "q_min_mean": float(i + seed),
+        }
+        for i, ret in enumerate(returns)
+    ]
+    action_diffs = {"timesteps": 200, "step": [1, 2, 3], "d_0": [0.1, 0.2, 0.3], "d_1": [0.0, 0.5, 1.0]}
+    write_run_folder(root, info, rows, action_diffs)
 
 
 def test_report_numbers_on_hand_made_results(tmp_path):
