@@ -1,10 +1,14 @@
 """Smoke tests: each benchmark script runs end to end for a few steps and prints its figures."""
 
+import csv
 import runpy
 import sys
 from pathlib import Path
 
 import pytest
+import torch as th
+
+from sb3_meso import MeSO
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 # The eager variants: the compiled ones are timed once, in test_step_time_smoke (compilation takes seconds).
@@ -84,3 +88,37 @@ def test_learn_time_smoke(monkeypatch, capsys):
     # Eager steps compile nothing: their first train() call is not much slower than the others
     compile_seconds = [float(line.split("compilation")[1].split()[0]) for line in out.splitlines() if "compilation" in line]
     assert len(compile_seconds) == 2 and all(seconds < 1.0 for seconds in compile_seconds)
+
+
+def test_bf16_gradients_writes_the_errors(monkeypatch, capsys, tmp_path):
+    out_csv = tmp_path / "gradient_errors.csv"
+    argv = ["--env", "Pendulum-v1", "--n-timesteps", "300", "--learning-starts", "100", "--batch-size", "32"]
+    run_script("bf16_gradients.py", [*argv, "--points", "150", "300", "--out", str(out_csv)], monkeypatch)
+    rows = list(csv.DictReader(out_csv.open()))
+    precisions = runpy.run_path(str(BENCHMARKS / "bf16_gradients.py"))["PRECISIONS"]
+    assert [(int(row["timesteps"]), row["network"], row["precision"]) for row in rows] == [
+        (point, network, precision) for point in (150, 300) for precision in precisions for network in ("critic", "actor")
+    ]
+    for row in rows:
+        # float32 against float64: rounding-level, yet not zero (the reference really is another computation)
+        if row["precision"] == "fp32":
+            assert 0 < float(row["relative_error"]) < 1e-4, row
+        assert float(row["gradient_norm_float64"]) > 0
+        assert abs(float(row["loss"]) - float(row["loss_float64"])) <= 1e-4 * max(1.0, abs(float(row["loss_float64"])))
+    assert "only the fp32 errors" in capsys.readouterr().out or "bf16" in precisions
+
+
+def test_bf16_gradients_measuring_leaves_the_run_unchanged():
+    script = runpy.run_path(str(BENCHMARKS / "bf16_gradients.py"))
+    parameters = []
+    for callback in (None, script["GradientErrorsAt"]([120, 200], 32)):
+        model = MeSO("MlpPolicy", "Pendulum-v1", learning_starts=100, batch_size=32, seed=3, compile_update=False)
+        model.learn(200, callback=callback)
+        parameters.append(th.nn.utils.parameters_to_vector(model.policy.parameters()))
+    assert len(callback.rows) == 2 * 2 * len(script["PRECISIONS"])
+    assert th.equal(parameters[0], parameters[1])
+
+
+def test_bf16_gradients_refuses_points_before_training(monkeypatch):
+    with pytest.raises(SystemExit):
+        run_script("bf16_gradients.py", ["--n-timesteps", "300", "--learning-starts", "100", "--points", "50"], monkeypatch)

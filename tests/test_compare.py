@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch as th
 from conftest import ALGOS, ENV, EVAL_FREQ, FAIL_ENV_VAR, N_TIMESTEPS, RUN_DIRS, SEEDS, TINY_ARGS, tiny_grid
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
@@ -18,6 +19,7 @@ from sb3_meso.experiments.grid import (
     parse_hyperparams,
     parse_per_env,
     parse_variants,
+    unrunnable_here,
     validate_grid,
 )
 from sb3_meso.experiments.store import RUN_FILE
@@ -199,6 +201,25 @@ def test_variants_run_beside_their_algorithm_under_their_own_name():
     # the base algorithm's overrides, plus the variant's own
     assert dict(variant.hyperparams) == {"learning_starts": 10, "forward_kl_gradient": "pathwise", "beta": 0.5}
     assert len(grid) == 5
+
+
+@pytest.mark.parametrize("has_bf16", [False, True])
+def test_bf16_grid_on_a_cpu_without_bf16_is_refused_before_any_run(monkeypatch, tmp_path, capsys, has_bf16):
+    monkeypatch.setattr(th.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: has_bf16)
+    variants = parse_variants(["meso-bf16=meso:bf16_matmul=True"], ["meso"])
+    errors = unrunnable_here({"meso": {}, "sac": {}}, variants)
+    if has_bf16:
+        assert errors == []
+        return
+    assert errors == [
+        "--hyperparams: meso-bf16: bf16_matmul=True, but this machine's CPU has no bf16 matrix instructions (AMX or "
+        "AVX-512-BF16), so its runs would fail; run the grid on a CPU that has them (or on dask workers that do)"
+    ]
+    argv = ["--algos", "meso", "--variant", "meso-bf16=meso:bf16_matmul=True", "--envs", ENV, "--seeds", "0"]
+    with pytest.raises(SystemExit) as exit_info:
+        compare.main([*argv, "--n-timesteps", "300", "--results-dir", str(tmp_path / "results")])
+    assert exit_info.value.code == 2
+    assert "nothing was run" in capsys.readouterr().out and not (tmp_path / "results").exists()
 
 
 def test_bad_variants_are_listed():

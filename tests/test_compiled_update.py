@@ -173,6 +173,15 @@ def test_bf16_matmul_changes_only_the_products_precision(monkeypatch):
         assert param.dtype == th.float32
 
 
+def test_uses_bf16_matmul_says_what_runs():
+    assert not MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=SMALL).uses_bf16_matmul
+    if th.ops.mkldnn._is_mkldnn_bf16_supported():
+        assert MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=SMALL, bf16_matmul=True).uses_bf16_matmul
+    else:
+        with pytest.raises(ValueError, match="no bf16 matrix instructions"):
+            MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=SMALL, bf16_matmul=True)
+
+
 def test_bf16_matmul_bad_value():
     with pytest.raises(ValueError, match="`bf16_matmul` must be a bool"):
         MeSO("MlpPolicy", "Pendulum-v1", bf16_matmul="yes")

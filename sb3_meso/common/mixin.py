@@ -194,6 +194,11 @@ class MeSOMixin:
         """Whether ``train`` runs the losses through ``torch.compile`` (see ``compile_update``)."""
         return self._compiled_critic_loss is not None
 
+    @property
+    def uses_bf16_matmul(self) -> bool:
+        """Whether ``train``'s losses compute their float32 matrix products in bf16 (see ``bf16_matmul``)."""
+        return self.bf16_matmul
+
     def _excluded_save_params(self) -> list[str]:
         # Compiled functions cannot be saved; ``_setup_model`` rebuilds them on load.
         return [*super()._excluded_save_params(), "_compiled_critic_loss", "_compiled_actor_loss"]  # type: ignore[misc]

@@ -51,6 +51,7 @@ from sb3_meso.experiments.grid import (
     parse_per_env,
     parse_variants,
     plan_grid,
+    unrunnable_here,
     validate_grid,
 )
 from sb3_meso.experiments.store import LOG_FILE, ResultsFolderBusy, ResultsFolderUnusable, ResultsStore
@@ -171,6 +172,8 @@ def main(argv: list[str] | None = None) -> None:
     hyperparams = parse_hyperparams(args.hyperparams, args.algos, errors)
     variants = parse_variants(args.variant, args.algos, errors)
     errors += validate_grid(args.algos, args.envs, hyperparams, variants)
+    if args.backend == "local":
+        errors += unrunnable_here(hyperparams, variants)
     if errors:
         _refuse(console, errors)
     cores = available_cores()

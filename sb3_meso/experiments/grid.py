@@ -335,6 +335,31 @@ def validate_grid(
     return sorted(set(errors), key=errors.index)
 
 
+def unrunnable_here(
+    hyperparams: dict[str, dict[str, Any]], variants: dict[str, tuple[str, dict[str, Any]]] | None = None
+) -> list[str]:
+    """
+    Settings that this machine cannot run, for a grid whose runs run here (the local backend): ``bf16_matmul=True``
+    on a CPU without bf16 matrix instructions, where every such run would fail after the others had trained.
+
+    :return: one message per algorithm or variant that asks for it (empty when all can run)
+    """
+    import torch as th
+
+    if th.ops.mkldnn._is_mkldnn_bf16_supported():
+        return []
+    settings = {
+        **hyperparams,
+        **{name: {**hyperparams.get(algo, {}), **own} for name, (algo, own) in (variants or {}).items()},
+    }
+    return [
+        f"--hyperparams: {label}: bf16_matmul=True, but this machine's CPU has no bf16 matrix instructions (AMX or "
+        "AVX-512-BF16), so its runs would fail; run the grid on a CPU that has them (or on dask workers that do)"
+        for label, overrides in settings.items()
+        if overrides.get("bf16_matmul") is True
+    ]
+
+
 def cell_hyperparams(specs: Sequence[RunSpec]) -> dict[tuple[str, str], tuple[RunSpec, dict[str, Any]]]:
     """
     The hyperparameters each cell (algorithm or variant x env) of a grid will train with, read from the zoo before
