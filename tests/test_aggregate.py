@@ -335,3 +335,42 @@ def test_at_a_glance_reads_the_return_row_across_tasks(tmp_path, few_reps):
     assert at_a_glance.with_block(readme, "new") == f"intro\n{at_a_glance.START}\nnew\n{at_a_glance.END}\nrest\n"
     with pytest.raises(SystemExit):
         at_a_glance.with_block("no markers", "new")
+
+
+# --- verdicts at several budgets, side by side (benchmarks/verdicts_by_budget.py) ----------------------------
+
+
+def test_verdicts_by_budget_side_by_side(tmp_path, few_reps, monkeypatch):
+    # The side-by-side table shows no p-values: skip their bootstraps
+    monkeypatch.setattr(report, "overlap_p_value", lambda values_a, values_b: math.nan)
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "verdicts_by_budget.py"
+    spec = importlib.util.spec_from_file_location("verdicts_by_budget", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    short, long = tmp_path / "short", tmp_path / "long"
+    for seed in range(5):
+        for env in ("EnvA-v0", "EnvB-v0"):
+            # short budget: a tie everywhere; long budget: meso far ahead on EnvA only
+            _write_run(short, env, "meso", seed, [0.0, 10.0 + seed])
+            _write_run(short, env, "sac", seed, [0.0, 10.0 + seed])
+            ahead = 100.0 if env == "EnvA-v0" else 0.0
+            _write_run(long, env, "meso", seed, [0.0, 5.0, 10.0 + seed + ahead])
+            _write_run(long, env, "sac", seed, [0.0, 5.0, 10.0 + seed])
+    (long / "EnvB-v0" / "sac" / "seed_9").mkdir()  # a run that never finished: listed, not used
+    lines = module.side_by_side({"short": short, "long": long}, "meso", "sac", ["EnvA-v0", "EnvB-v0"])
+    rows = {tuple(cell.strip() for cell in line.split("|")[1:3]): line for line in lines if line.startswith("| Env")}
+    assert "**inconclusive** (100 steps)" in rows[("EnvA-v0", RETURN_CLAIM)].split("|")[3]
+    assert "**holds** (200 steps)" in rows[("EnvA-v0", RETURN_CLAIM)].split("|")[5]
+    assert "**inconclusive** (200 steps)" in rows[("EnvB-v0", RETURN_CLAIM)].split("|")[5]
+    # each cell is the report's own verdict for that folder
+    runs, _, _ = report.load_runs(long)
+    per_task, _ = report.claim_rows(runs, "meso", "sac", report._comparisons(runs))
+    (env_a_return,) = [row for row in per_task if row.task.startswith("EnvA-v0") and row.claim.text == RETURN_CLAIM]
+    assert env_a_return.numbers in rows[("EnvA-v0", RETURN_CLAIM)]
+    assert any(line.startswith("| across 2 tasks | " + RETURN_CLAIM) for line in lines)
+    assert "short (" in "\n".join(lines) and "nothing left out" in "\n".join(lines)
+    assert any("seed_9" in line for line in lines) and any(
+        line.startswith("long (") and "1 left out" in line for line in lines
+    )
+    with pytest.raises(SystemExit, match="no finished runs of EnvC-v0/meso"):
+        module.side_by_side({"short": short}, "meso", "sac", ["EnvC-v0"])
