@@ -6,8 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import sb3_meso
 from sb3_meso.version import training_code_digest
 
@@ -121,10 +119,33 @@ def test_the_checks_see_imports():
     assert "sb3_meso.common.compilation" in IMPORTS["sb3_meso.common.mixin"]
 
 
-@pytest.mark.parametrize("module", sorted(MODULES))
-def test_each_module_imports_on_its_own(module):
-    result = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True, timeout=120)
+# Each module is imported first in a process of its own, forked from one that has loaded the third-party libraries
+# but no sb3_meso module: an import cycle inside the package shows as it would in a fresh interpreter, and the
+# children do not each pay for importing torch again.
+FORKED_IMPORTS = """
+import importlib, os, sys
+import gymnasium, numpy, pandas, sb3_contrib, stable_baselines3, torch, yaml
+assert not [name for name in sys.modules if name.startswith("sb3_meso")]
+for module in sys.argv[1:]:
+    pid = os.fork()
+    if pid == 0:
+        try:
+            importlib.import_module(module)
+        except BaseException as error:
+            print(f"{module}: {type(error).__name__}: {error}", file=sys.stderr, flush=True)
+            os._exit(1)
+        os._exit(0)
+    if os.waitpid(pid, 0)[1] != 0:
+        print(module, flush=True)
+"""
+
+
+def test_each_module_imports_on_its_own():
+    result = subprocess.run(
+        [sys.executable, "-c", FORKED_IMPORTS, *sorted(MODULES)], capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr
+    assert result.stdout == "", f"modules that fail when imported first:\n{result.stdout}{result.stderr}"
 
 
 def test_import_loads_no_compiler():
