@@ -1,6 +1,11 @@
 """``sb3-meso compare`` with exact checkpoints: a run killed in the middle resumes and ends as if never stopped."""
 
 import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import pandas as pd
 import pytest
@@ -62,6 +67,48 @@ def test_checkpoints_left_by_a_killed_compare_move_into_the_next_attempt(tmp_pat
     staging = store.begin("Pendulum-v1", "meso", 0)
     assert [path.name for path in staging.iterdir()] == [CHECKPOINTS_DIR]
     assert [path.name for path in checkpoint_dirs(staging / CHECKPOINTS_DIR)] == ["checkpoint_100"]
+
+
+def test_runs_of_a_stopped_compare_resume_from_their_checkpoints(tmp_path):
+    args = grid_args(tmp_path / "uninterrupted")
+    args[args.index("--n-timesteps") + 1] = "600"
+    compare.main(args)
+    full = tmp_path / "uninterrupted" / RUN
+
+    results = tmp_path / "stopped"
+    args[args.index("--results-dir") + 1] = str(results)
+    checkpoints = results / f"{RUN}.partial" / CHECKPOINTS_DIR
+    process = subprocess.Popen([sys.executable, "-m", "sb3_meso.experiments.compare", *args], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+
+    def latest_checkpoint_step() -> int:
+        found = checkpoint_dirs(checkpoints)
+        return int(found[-1].name.rsplit("_", 1)[1]) if found else 0
+
+    while latest_checkpoint_step() < 300 and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=120) == 130, "compare was stopped in the middle of its run"
+    assert checkpoint_dirs(checkpoints), "the stopped run's checkpoints are left in its .partial folder"
+    other_settings = tmp_path / "other_settings"
+    shutil.copytree(results, other_settings)
+
+    # The same command again: the run goes on from its latest checkpoint, to the uninterrupted run's numbers
+    compare.main(args)
+    info = json.loads((results / RUN / RUN_FILE).read_text())
+    assert info["status"] == "ok" and info["resumed"][0]["from_step"] >= 300 and info["resumed"][0]["exact"]
+    pd.testing.assert_frame_equal(evaluations(results / RUN), evaluations(full))
+    assert (results / RUN / ACTION_DIFFS_FILE).read_bytes() == (full / ACTION_DIFFS_FILE).read_bytes()
+
+    # Another command (here another evaluation schedule) does not go on from the first one's checkpoints
+    args[args.index("--results-dir") + 1] = str(other_settings)
+    args[args.index("--eval-freq") + 1] = "200"
+    compare.main(args)
+    info = json.loads((other_settings / RUN / RUN_FILE).read_text())
+    assert info["status"] == "ok" and "resumed" not in info
+    assert "belongs to a run with other settings" in info["checkpoint_refused"]
+    assert "eval_freq 100 there, 200 now" in info["checkpoint_refused"]
+    assert pd.read_csv(other_settings / RUN / EVALUATIONS_FILE)["timesteps"].tolist() == list(range(0, 601, 200))
 
 
 def test_a_damaged_checkpoint_is_refused_and_the_run_starts_over(tmp_path, monkeypatch):

@@ -408,7 +408,10 @@ def run_grid(
                 continue
             if stored is not None and stored.problems:
                 console.print(f"redoing {spec.name}: {'; '.join(stored.problems)}", highlight=False)
-            store.discard_staging(*spec.key)
+            # A local run's staging folder may hold the checkpoints of an attempt that a stop of compare left:
+            # the run's worker takes them from there (ResultsStore.begin). A dask run checkpoints elsewhere.
+            if backend != "local":
+                store.discard_staging(*spec.key)
             todo.append(spec)
         if backend == "dask":
             if checkpoint_dir is None and scheduler_address is None:

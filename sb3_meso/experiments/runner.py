@@ -29,7 +29,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, ResultsStore, env_folder
+from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, ResultsStore, StoredRun, env_folder
 
 # Set to "ALGO/ENV/SEED" to make that run raise (tests of the crash path without a broken env).
 FAIL_ENV_VAR = "SB3_MESO_COMPARE_FAIL"
@@ -41,6 +41,8 @@ KILL_ENV_VAR = "SB3_MESO_COMPARE_KILL"
 RUN_TMP_PREFIX = "sb3_meso_run_"
 # What a local worker sends its parent once its run is committed (anything else it sends is why it could not be)
 COMMITTED = ""
+# Beside a run's checkpoints: the settings of the run they belong to (a resume under other settings is refused)
+CHECKPOINT_SETTINGS_FILE = "run_settings.json"
 
 
 class RunRetried(RuntimeError):
@@ -192,8 +194,10 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     info: dict[str, Any] = {}
     checkpoint_path = Path(spec.checkpoint_dir) if spec.checkpoint_dir else out_dir / CHECKPOINTS_DIR
     checkpoints = None
+    settings = StoredRun(out_dir, expected_info(spec)).settings
     if spec.checkpoint_freq > 0 and checkpoint_dirs(checkpoint_path):
         try:
+            _check_checkpoint_settings(checkpoint_path, settings)
             # The env the zoo just built, and a fresh metrics callback: the checkpoint puts both in the run's state
             model, checkpoints = load_checkpoint(checkpoint_path, type(model), model.get_env(), callbacks_with_state=[metrics])
         except CheckpointError as error:
@@ -209,6 +213,8 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         info["resumed"] = checkpoints.resumes
     else:
         if spec.checkpoint_freq > 0:
+            checkpoint_path.mkdir(parents=True, exist_ok=True)
+            (checkpoint_path / CHECKPOINT_SETTINGS_FILE).write_text(json.dumps(settings, indent=1, sort_keys=True))
             exp_manager.callbacks.append(ExactCheckpointCallback(checkpoint_path, spec.checkpoint_freq, [metrics]))
         exp_manager.learn(model)
     # ExperimentManager.learn swallows KeyboardInterrupt: an interrupted run must not count as finished.
@@ -221,6 +227,28 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     shutil.rmtree(checkpoint_path, ignore_errors=True)
     info["trained_steps"], info["gradient_steps"] = int(model.num_timesteps), _gradient_steps(model)
     return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), **info}
+
+
+def _check_checkpoint_settings(checkpoint_path: Path, settings: dict[str, str]) -> None:
+    """
+    Raise ``CheckpointError`` unless the checkpoints under ``checkpoint_path`` belong to a run with ``settings``:
+    a run stopped under one command must not be resumed under another one (another budget, evaluation schedule or
+    hyperparameters), which would train on with the first command's settings while recording the second's.
+    """
+    from sb3_meso.checkpoint import CheckpointError
+
+    try:
+        recorded = json.loads((checkpoint_path / CHECKPOINT_SETTINGS_FILE).read_text())
+    except (OSError, ValueError) as error:
+        raise CheckpointError(
+            f"{checkpoint_path} does not record the settings of its run ({CHECKPOINT_SETTINGS_FILE}: {type(error).__name__})"
+        ) from error
+    differing = sorted(key for key in set(recorded) | set(settings) if recorded.get(key) != settings.get(key))
+    if differing:
+        changes = "; ".join(
+            f"{key} {recorded.get(key, 'absent')} there, {settings.get(key, 'absent')} now" for key in differing
+        )
+        raise CheckpointError(f"{checkpoint_path} belongs to a run with other settings ({changes})")
 
 
 def _gradient_steps(model: Any) -> int:
