@@ -343,7 +343,10 @@ def run_grid(
                 continue
             if stored is not None and stored.problems:
                 console.print(f"redoing {spec.name}: {'; '.join(stored.problems)}", highlight=False)
-            store.discard_staging(*spec.key)
+            # A local run's staging folder may hold the checkpoints of an attempt that a stop of compare left:
+            # the run's worker takes them from there (ResultsStore.begin).
+            if backend != "local":
+                store.discard_staging(*spec.key)
             todo.append(spec)
         with _sigterm_interrupts(), _Reporter(todo, len(summary.skipped), console) as reporter:
             if todo and backend == "local":
