@@ -223,7 +223,8 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt as interrupt:
         console.print(
             f"sb3-meso compare: interrupted ({str(interrupt) or 'SIGINT'}); finished runs are kept, the runs in "
-            "flight were stopped (a local one leaves its .partial folder), and a rerun of the same command redoes them",
+            "flight were stopped (a local one leaves its .partial folder), and a rerun of the same command goes on "
+            "with them from their latest checkpoints",
             highlight=False,
         )
         sys.exit(130)

@@ -7,7 +7,7 @@ Layout::
     <results>/.sb3-meso.lock                    held by the one compare process writing the folder
     <results>/<env>/<algo>/seed_<seed>/         a committed run: run.json, evaluations.csv, action_diffs.csv,
                                                 log.txt, zoo/ (the zoo's own output)
-    <results>/<env>/<algo>/seed_<seed>.partial  a run in flight, or one a crash interrupted (redone by a rerun)
+    <results>/<env>/<algo>/seed_<seed>.partial  a run in flight, or one a stop interrupted (a rerun resumes it)
 
 ``<env>`` is the environment id with the ``/`` of a namespace written ``+`` (``ns/Env-v0`` is ``ns+Env-v0``, see
 :func:`env_folder`), ``<algo>`` the algorithm's or variant's name. Nothing is written or deleted through a symbolic
