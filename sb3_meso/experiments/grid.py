@@ -293,6 +293,17 @@ def _check_env(env_id: str) -> str | None:
     return None
 
 
+def labelled_overrides(
+    hyperparams: dict[str, dict[str, Any]], variants: dict[str, tuple[str, dict[str, Any]]] | None = None
+) -> dict[str, tuple[str, dict[str, Any]]]:
+    """
+    Each algorithm's and variant's name, with the algorithm it runs and the overrides it trains with: an
+    algorithm's own, and for a variant its algorithm's overrides with the variant's own on top.
+    """
+    own = {algo: (algo, overrides) for algo, overrides in hyperparams.items()}
+    return own | {name: (algo, {**hyperparams.get(algo, {}), **extra}) for name, (algo, extra) in (variants or {}).items()}
+
+
 def validate_grid(
     algos: Sequence[str],
     envs: Sequence[str],
@@ -319,8 +330,7 @@ def validate_grid(
         if name.lower() in known:
             errors.append(f"--variant: the name {name!r} (a variant of {algo}) is an algorithm's name: give it its own")
     errors += [error for env_id in envs if (error := _check_env(env_id)) is not None]
-    variant_overrides = {name: (algo, {**hyperparams.get(algo, {}), **own}) for name, (algo, own) in variants.items()}
-    for label, (algo, overrides) in {**{a: (a, o) for a, o in hyperparams.items()}, **variant_overrides}.items():
+    for label, (algo, overrides) in labelled_overrides(hyperparams, variants).items():
         if algo not in classes or not overrides:
             continue
         accepted = set(inspect.signature(classes[algo].__init__).parameters) - {"self", "env"}
@@ -348,14 +358,10 @@ def unrunnable_here(
 
     if th.ops.mkldnn._is_mkldnn_bf16_supported():
         return []
-    settings = {
-        **hyperparams,
-        **{name: {**hyperparams.get(algo, {}), **own} for name, (algo, own) in (variants or {}).items()},
-    }
     return [
         f"--hyperparams: {label}: bf16_matmul=True, but this machine's CPU has no bf16 matrix instructions (AMX or "
         "AVX-512-BF16), so its runs would fail; run the grid on a CPU that has them (or on dask workers that do)"
-        for label, overrides in settings.items()
+        for label, (_, overrides) in labelled_overrides(hyperparams, variants).items()
         if overrides.get("bf16_matmul") is True
     ]
 

@@ -194,7 +194,8 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     info: dict[str, Any] = {}
     checkpoint_path = Path(spec.checkpoint_dir) if spec.checkpoint_dir else out_dir / CHECKPOINTS_DIR
     checkpoints = None
-    settings = StoredRun(out_dir, expected_info(spec)).settings
+    # What the checkpoints record of their run, and what a resume must match (read only where there are checkpoints)
+    settings = StoredRun(out_dir, expected_info(spec)).settings if spec.checkpoint_freq > 0 else {}
     if spec.checkpoint_freq > 0 and checkpoint_dirs(checkpoint_path):
         try:
             _check_checkpoint_settings(checkpoint_path, settings)
