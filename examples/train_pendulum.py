@@ -1,7 +1,7 @@
 """
 Train MeSO on Pendulum-v1 for a short budget, print its evaluation return and save a learning curve.
 
-    python examples/train_pendulum.py                      # 6000 steps, ~2 minutes on one CPU core
+    python examples/train_pendulum.py                      # 6000 steps, 2-3 minutes on one CPU core
     python examples/train_pendulum.py --timesteps 20000 --output-dir runs/pendulum
 """
 
