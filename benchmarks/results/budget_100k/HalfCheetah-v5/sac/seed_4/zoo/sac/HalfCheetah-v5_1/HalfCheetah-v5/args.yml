@@ -1,0 +1,28 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - sac
+  - - checkpoint_freq
+    - 10000
+  - - device
+    - auto
+  - - env_id
+    - HalfCheetah-v5
+  - - eval_freq
+    - 5000
+  - - hyperparams
+    - !!python/tuple
+      - !!python/tuple
+        - learning_starts
+        - 10000
+  - - n_eval_episodes
+    - 10
+  - - n_threads
+    - 1
+  - - n_timesteps
+    - 100000
+  - - save_model
+    - false
+  - - seed
+    - 4
+  - - tensorboard
+    - false
