@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 RESULTS = Path("benchmarks") / "results"
 # The committed grids whose reports have the section across tasks, in the order of the README
-GRIDS = ("short_budget", "forward_kl", "mid_budget", "family")
+GRIDS = ("short_budget", "forward_kl", "mid_budget", "family", "budget_100k")
 PAPER_STEPS = 1_000_000
 START, END = "<!-- at-a-glance:start -->", "<!-- at-a-glance:end -->"
 RETURN_CLAIM = "return at least the baseline's (Fig. 4)"
