@@ -17,6 +17,7 @@ import csv
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
@@ -32,24 +33,34 @@ PAIR_HEADING = re.compile(r"^### (\S+) vs (\S+)$")
 def budget(summary: Path) -> tuple[str, int]:
     """
     :param summary: a grid's ``summary.csv``
-    :return: its budget as a share of the paper's 1M steps (``0.5-0.8% (5k-8k steps)``: each task's budget is the
-        fewest steps any algorithm ran on it; PPO completes its last rollout past it), and its number of tasks
+    :return: the steps its runs were read at, as a share of the paper's 1M steps, and the schedule they ran on
+        (``0.5-0.8% (5k-8k steps), each its own schedule``: each task's steps are the fewest any algorithm ran on
+        it, since PPO completes its last rollout past them; a run's schedule is its budget ``n_timesteps``, over
+        which alpha' anneals, recorded from the ``schedule`` column on, and equal to the steps in grids written
+        before it), and its number of tasks
     """
     steps: dict[str, int] = {}
+    schedules: dict[str, int] = {}
     with summary.open(newline="") as file:
         for row in csv.DictReader(file):
             steps[row["env"]] = min(int(row["timesteps"]), steps.get(row["env"], sys.maxsize))
-    low, high = min(steps.values()), max(steps.values())
+            schedule = int(row.get("schedule") or row["timesteps"])
+            schedules[row["env"]] = min(schedule, schedules.get(row["env"], sys.maxsize))
 
     def share(n: int) -> str:
         return f"{100 * n / PAPER_STEPS:g}"
 
     def thousands(n: int) -> str:
-        return f"{n / 1000:g}k"
+        return f"{n / 1000:g}k" if n < PAPER_STEPS else f"{n / PAPER_STEPS:g}M"
 
-    if low == high:
-        return f"{share(low)}% ({thousands(low)} steps)", len(steps)
-    return f"{share(low)}-{share(high)}% ({thousands(low)}-{thousands(high)} steps)", len(steps)
+    def span(values: list[int], text: Any) -> str:
+        low, high = min(values), max(values)
+        return text(low) if low == high else f"{text(low)}-{text(high)}"
+
+    read = f"{span(list(steps.values()), share)}% ({span(list(steps.values()), thousands)} steps)"
+    if all(steps[env] >= schedules[env] for env in steps):
+        return f"{read}, each its own schedule", len(steps)
+    return f"{read} of a {span(list(schedules.values()), thousands)}-step schedule", len(steps)
 
 
 def return_verdicts(report: Path) -> list[str]:
@@ -81,10 +92,12 @@ def block() -> str:
         "**The evidence at a glance** (written by `benchmarks/at_a_glance.py` from the committed reports): for each "
         "claims pair, the probability that a run of the first algorithm ends above a run of the second on a task, "
         "averaged over the grid's tasks, with its 95% stratified-bootstrap CI over seeds (rliable) and its verdict "
-        "(holds only when the whole CI lies above 0.5; see [`docs/statistics.md`](docs/statistics.md)). Every grid "
-        "ran a small share of the paper's 1M steps.",
+        "(holds only when the whole CI lies above 0.5; see [`docs/statistics.md`](docs/statistics.md)). A run's "
+        "schedule is the budget its alpha' anneals over: a grid whose runs are each their own schedule ran shorter "
+        "runs than the paper's 1M, not the paper's runs stopped early.",
         "",
-        "| grid | budget (share of the paper's 1M steps) | tasks | P(A > B) on final return across tasks [95% CI]: verdict |",
+        "| grid | steps (share of the paper's 1M) and schedule | tasks | P(A > B) on final return across tasks [95% CI]: "
+        "verdict |",
         "| --- | --- | ---: | --- |",
     ]
     for grid in GRIDS:

@@ -11,7 +11,11 @@ training and once at its end) it runs deterministic episodes on a separate evalu
   does not provide it),
 - ``policy_std``: mean std of the Gaussian policy over a batch of states (Fig. 6; NaN for deterministic policies),
 - ``q_min_mean``: mean ``min_j Q_j(s, a)`` over a replay batch ``(s, a)`` (Fig. 7; NaN without twin/continuous critics;
-  for a quantile critic such as TQC's, ``Q_j`` is the mean of critic ``j``'s quantiles).
+  for a quantile critic such as TQC's, ``Q_j`` is the mean of critic ``j``'s quantiles),
+- ``alpha``, ``alpha_prime`` and ``log_prob_mean``: the entropy terms of a max-entropy actor (SAC, MeSO, TQC,
+  CrossQ): the entropy coefficient ``alpha``, the critic target's coefficient (MeSO's ``alpha'``; ``alpha`` for the
+  others), and the mean ``log pi(a|s)`` of actions drawn from the policy at the replay batch's states (NaN for the
+  algorithms without them).
 
 For off-policy algorithms the batch of states is a replay batch; for on-policy ones (no replay buffer) it is the
 states visited in the evaluation episodes. Replay samples are drawn with the global NumPy RNG saved and restored, so
@@ -25,7 +29,7 @@ File formats (plain CSV with a header row):
 
 ``evaluations.csv``
     ``timesteps, wall_time_s, n_episodes, mean_return, std_return, mean_ep_length, action_smoothness, ctrl_reward,
-    policy_std, q_min_mean`` (empty field = not available)
+    policy_std, q_min_mean, alpha, alpha_prime, log_prob_mean`` (empty field = not available)
 ``action_diffs.csv``
     ``timesteps, step, d_0, ..., d_{n-1}``: row ``step = t`` holds ``|a_t,i - a_{t-1,i}|`` for ``t = 1..T-1``.
 """
@@ -63,6 +67,9 @@ EVALUATION_FIELDS = (
     "ctrl_reward",
     "policy_std",
     "q_min_mean",
+    "alpha",
+    "alpha_prime",
+    "log_prob_mean",
 )
 EVALUATIONS_FILE = "evaluations.csv"
 ACTION_DIFFS_FILE = "action_diffs.csv"
@@ -165,6 +172,31 @@ def mean_q_min(model: BaseAlgorithm, observations: Any, actions: th.Tensor) -> f
         output = critic(observations, actions)
         q_values = output.mean(dim=2) if isinstance(output, th.Tensor) else th.cat(output, dim=1)
         return float(min_over_critics(q_values).mean().item())
+
+
+def entropy_terms(model: BaseAlgorithm, observations: Any) -> tuple[float, float, float]:
+    """
+    The entropy terms of a max-entropy actor-critic at a batch of states: ``alpha``, the critic target's
+    coefficient (MeSO's ``alpha' = alpha * alpha_prime_factor()``, Eq. 17; ``alpha`` for SAC, TQC and CrossQ), and the
+    mean ``log pi(a|s)`` of actions drawn from the policy. The draw takes torch's generators' state and gives it
+    back, so measuring does not change the training run.
+
+    :param model: an SB3 model
+    :param observations: a batch of observations (tensor or dict of tensors) on the model's device
+    :return: the three values; NaN for a model without an entropy coefficient or a stochastic actor
+    """
+    actor = getattr(model.policy, "actor", None)
+    log_ent_coef = getattr(model, "log_ent_coef", None)
+    fixed = getattr(model, "ent_coef_tensor", None)
+    if actor is None or not hasattr(actor, "action_log_prob") or (log_ent_coef is None and fixed is None):
+        return math.nan, math.nan, math.nan
+    with th.no_grad():
+        alpha = float(th.exp(log_ent_coef).item()) if log_ent_coef is not None else float(fixed.item())  # type: ignore[union-attr]
+        factor = model.alpha_prime_factor() if hasattr(model, "alpha_prime_factor") else 1.0
+        cuda = [model.device] if model.device.type == "cuda" else []
+        with th.random.fork_rng(devices=cuda):
+            _, log_prob = actor.action_log_prob(observations)
+        return alpha, alpha * factor, float(log_prob.mean().item())
 
 
 def _fmt(value: float) -> str:
@@ -287,7 +319,8 @@ class PaperMetricsCallback(BaseCallback):
             list(map(float, returns)), list(map(int, lengths)), smoothness, ctrl, episode_actions, visited
         )
 
-    def _batch_measures(self, visited: list[Any]) -> tuple[float, float]:
+    def _batch_measures(self, visited: list[Any]) -> tuple[float, ...]:
+        """``policy_std``, ``q_min_mean``, ``alpha``, ``alpha_prime`` and ``log_prob_mean`` over a batch of states."""
         model = self.model
         batch_size = self.batch_size or int(getattr(model, "batch_size", 256) or 256)
         batch = _state_batch(model, batch_size)
@@ -297,17 +330,21 @@ class PaperMetricsCallback(BaseCallback):
             training = model.policy.training
             model.policy.set_training_mode(False)
             try:
-                return policy_std(model, observations), mean_q_min(model, observations, actions)
+                return (
+                    policy_std(model, observations),
+                    mean_q_min(model, observations, actions),
+                    *entropy_terms(model, observations),
+                )
             finally:
                 model.policy.set_training_mode(training)
         if getattr(model, "replay_buffer", None) is not None:
-            return math.nan, math.nan  # off-policy, but nothing stored yet
+            return (math.nan,) * 5  # off-policy, but nothing stored yet
         if isinstance(visited[0], dict):
             stacked: Any = {key: np.concatenate([o[key] for o in visited]) for key in visited[0]}
         else:
             stacked = np.concatenate(visited)
         observations, _ = model.policy.obs_to_tensor(stacked)
-        return policy_std(model, observations), math.nan
+        return policy_std(model, observations), math.nan, math.nan, math.nan, math.nan
 
     def evaluate(self) -> dict[str, float]:
         """
@@ -321,9 +358,10 @@ class PaperMetricsCallback(BaseCallback):
             except AttributeError as e:
                 raise AssertionError("Training and eval env are not wrapped the same way") from e
         self.model.policy.set_training_mode(False)
+        evaluation_start = time.perf_counter()
         episodes = self._run_episodes()
         returns, lengths, smoothness = episodes.returns, episodes.lengths, episodes.smoothness
-        std, q_min = self._batch_measures(episodes.visited)
+        std, q_min, alpha, alpha_prime, log_prob = self._batch_measures(episodes.visited)
         ctrl_values = [c for c in episodes.ctrl_rewards if not math.isnan(c)]
         record = {
             "timesteps": int(self.num_timesteps),
@@ -336,6 +374,9 @@ class PaperMetricsCallback(BaseCallback):
             "ctrl_reward": float(np.mean(ctrl_values)) if ctrl_values else math.nan,
             "policy_std": std,
             "q_min_mean": q_min,
+            "alpha": alpha,
+            "alpha_prime": alpha_prime,
+            "log_prob_mean": log_prob,
         }
         self.records.append(record)
         self._last_eval_timestep = self.num_timesteps
@@ -349,7 +390,8 @@ class PaperMetricsCallback(BaseCallback):
         if self.verbose >= 1:
             print(
                 f"Eval num_timesteps={self.num_timesteps}, return={record['mean_return']:.2f} "
-                f"+/- {record['std_return']:.2f}, smoothness={record['action_smoothness']:.4f}"
+                f"+/- {record['std_return']:.2f}, smoothness={record['action_smoothness']:.4f}, "
+                f"evaluation took {time.perf_counter() - evaluation_start:.2f}s"
             )
         if self.results_dir is not None:
             self._write(record)

@@ -22,6 +22,12 @@ which ``learn``'s loop can be entered again without skipping or repeating anythi
 folder, every file fsynced, then renamed into place; only then is the previous checkpoint removed. Its
 ``manifest.json`` records every file's size and SHA-256, the package versions and what the run is (algorithm,
 envs), and :func:`resume` refuses a checkpoint that does not match.
+
+**Stages of one run.** ``ExactCheckpointCallback(..., pause_at=N)`` pauses the run at the first rollout start at or
+after step ``N``: it writes a checkpoint there and raises :class:`TrainingPaused` out of ``learn``. The run keeps the
+schedule of its whole budget (``learn(1_000_000)`` paused at 200000 has the learning rate, ``alpha'`` and progress of
+the 1M run), and ``resume(..., pause_at=M)`` continues it, to the next stage or to its end, with the numbers of the
+run that never paused.
 """
 
 from __future__ import annotations
@@ -89,6 +95,25 @@ _SPACES = ("action_space", "observation_space", "_action_space", "_observation_s
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used: incomplete, damaged, or of another run or version."""
+
+
+class TrainingPaused(Exception):
+    """
+    Raised out of ``learn`` by :class:`ExactCheckpointCallback` with ``pause_at``, once the run's checkpoint at the
+    pause is written: the run is paused, neither finished nor failed, and :func:`resume` continues it.
+
+    :param step: the step of the checkpoint the run paused at
+    :param total_timesteps: the run's budget, which its schedules follow
+    :param save_path: the folder of its checkpoints
+    """
+
+    def __init__(self, step: int, total_timesteps: int, save_path: Path):
+        super().__init__(
+            f"paused at step {step} of {total_timesteps}, with an exact checkpoint in {save_path}: resume() continues it"
+        )
+        self.step = step
+        self.total_timesteps = total_timesteps
+        self.save_path = save_path
 
 
 # --- files --------------------------------------------------------------------------------------------------------
@@ -358,6 +383,8 @@ class ExactCheckpointCallback(BaseCallback):
         ``checkpoint_state()`` and ``restore_checkpoint_state(state)``, as
         :class:`~sb3_meso.callbacks.PaperMetricsCallback`), saved with each checkpoint
     :param verbose: 1 to print a line per checkpoint
+    :param pause_at: pause the run at the first rollout start at or after this step, below its budget: write a
+        checkpoint there and raise :class:`TrainingPaused` (``None``: run to the budget)
     """
 
     def __init__(
@@ -366,8 +393,12 @@ class ExactCheckpointCallback(BaseCallback):
         checkpoint_freq: int,
         callbacks_with_state: Sequence[BaseCallback] = (),
         verbose: int = 0,
+        pause_at: int | None = None,
     ):
         super().__init__(verbose)
+        if pause_at is not None and (isinstance(pause_at, bool) or not isinstance(pause_at, int) or pause_at < 1):
+            raise ValueError(f"`pause_at` must be None or an int >= 1, got {pause_at!r}")
+        self.pause_at = pause_at
         self.callbacks_with_state = list(callbacks_with_state)
         if isinstance(checkpoint_freq, bool) or not isinstance(checkpoint_freq, int) or checkpoint_freq < 1:
             raise ValueError(f"`checkpoint_freq` must be an int >= 1, got {checkpoint_freq!r}")
@@ -414,6 +445,11 @@ class ExactCheckpointCallback(BaseCallback):
         freq = self.checkpoint_freq
         if self._saved_timesteps is None or self.num_timesteps // freq > self._saved_timesteps // freq:
             self.save()
+        if self.pause_at is not None and self.pause_at <= self.num_timesteps < self.model._total_timesteps:
+            if self._saved_timesteps != self.num_timesteps:
+                self.save()
+            # Out of learn() at once: the model stays as checkpointed, and no callback runs past the pause
+            raise TrainingPaused(self.num_timesteps, self.model._total_timesteps, self.save_path)
 
     def _on_step(self) -> bool:
         # Where the run got to, for the next resume to say how many steps it runs again (a kill leaves no other trace)
@@ -640,6 +676,7 @@ def resume(
     callback: MaybeCallback = None,
     allow_version_change: bool = False,
     learn_kwargs: dict[str, Any] | None = None,
+    pause_at: int | None = None,
     **load_kwargs: Any,
 ) -> BaseAlgorithm:
     """
@@ -650,13 +687,16 @@ def resume(
     :param callback: the run's other callbacks, built as for the first ``learn``; those with
         ``restore_checkpoint_state`` continue from their checkpointed state, in order
     :param learn_kwargs: other arguments of ``learn`` (``log_interval``, ``tb_log_name``, ...)
+    :param pause_at: pause again at this step (see :class:`ExactCheckpointCallback`); ``None``: run to the budget
     :return: the trained model
+    :raise TrainingPaused: the run reached ``pause_at`` (its checkpoint there is written)
     """
     others = callback if isinstance(callback, list) else [] if callback is None else [callback]
     stateful = [other for other in others if hasattr(other, "restore_checkpoint_state")]
     model, checkpoints = load_checkpoint(save_path, algorithm_class, env, allow_version_change, stateful, **load_kwargs)
     if checkpoint_freq is not None:
         checkpoints.checkpoint_freq = checkpoint_freq
+    checkpoints.pause_at = pause_at
     callbacks = [checkpoints, *others]
     remaining = model._total_timesteps - model.num_timesteps
     return model.learn(remaining, callback=callbacks, reset_num_timesteps=False, **(learn_kwargs or {}))

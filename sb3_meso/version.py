@@ -4,37 +4,51 @@ from pathlib import Path
 
 __version__ = "0.1.0"
 
-# The package's modules that only read, present, schedule or store results: changing them changes no number a run
-# computes. Every other module (the algorithms, the metrics, the zoo plumbing, the runner, the checkpoints) is
-# training code.
-NOT_TRAINING_CODE = frozenset(
-    {
-        "cli.py",
-        "enjoy.py",
-        "version.py",
-        "experiments/__init__.py",
-        "experiments/backends.py",
-        "experiments/compare.py",
-        "experiments/grid.py",
-        "experiments/report.py",
-        "experiments/store.py",
-    }
+# The package's modules that decide a number a run computes: the algorithms and their losses, the paper's measures,
+# the exact checkpoints a run resumes from, the zoo plumbing that builds a run, and the runner that trains it. A
+# folder (ending in "/") stands for every module below it. Everything else (the report and its statistics, the grid's
+# planning and scheduling, the results store, the command line) only reads, presents, schedules or stores results:
+# editing it changes no number, so runs written before and after the edit still pool, and checkpoints still resume.
+TRAINING_CODE = (
+    "callbacks.py",
+    "checkpoint.py",
+    "train.py",
+    "zoo.py",
+    "common/",
+    "meso/",
+    "meso_crossq/",
+    "meso_tqc/",
+    "experiments/runner.py",
 )
+
+
+def is_training_code(name: str) -> bool:
+    """Whether the module ``name`` (its path in the package, ``experiments/runner.py``) is in :data:`TRAINING_CODE`."""
+    return any(name == entry or (entry.endswith("/") and name.startswith(entry)) for entry in TRAINING_CODE)
+
+
+def code_digest(root: Path) -> str:
+    """
+    The SHA-256 (first 16 hex digits) of the training code (:data:`TRAINING_CODE`) of a package folder, file by file.
+
+    :param root: the folder of an ``sb3_meso`` package
+    :return: the digest
+    """
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        name = path.relative_to(root).as_posix()
+        if is_training_code(name):
+            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
 
 
 @cache
 def training_code_digest() -> str:
     """
-    The SHA-256 (first 16 hex digits) of the package's training code, file by file: equal digests mean the same
-    code computed the runs. ``run.json`` and each checkpoint record it, so that a run is never resumed, or pooled
-    with others, across a change of the code that trains, even one that keeps the version number.
+    The digest of this package's training code (:func:`code_digest`): equal digests mean the same code computed the
+    runs. ``run.json`` and each checkpoint record it, so that a run is never resumed, or pooled with others, across a
+    change of the code that trains, even one that keeps the version number.
 
     :return: the digest
     """
-    root = Path(__file__).parent
-    digest = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        name = path.relative_to(root).as_posix()
-        if name not in NOT_TRAINING_CODE:
-            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()[:16]
+    return code_digest(Path(__file__).parent)

@@ -330,7 +330,7 @@ def test_at_a_glance_reads_the_return_row_across_tasks(tmp_path, few_reps):
     assert re.fullmatch(r"P\(meso > sac\) = 0\.640 \[\d\.\d{3}, \d\.\d{3}\]: \*\*(holds|inconclusive)\*\*", verdict), verdict
     assert missing == "`meso` vs `td3`: no finished runs of `td3`"
     # T1 and T2 ran 200 steps: 0.02% of the paper's 1M
-    assert at_a_glance.budget(tmp_path / report.SUMMARY_FILE) == ("0.02% (0.2k steps)", 2)
+    assert at_a_glance.budget(tmp_path / report.SUMMARY_FILE) == ("0.02% (0.2k steps), each its own schedule", 2)
     readme = f"intro\n{at_a_glance.START}\nold\n{at_a_glance.END}\nrest\n"
     assert at_a_glance.with_block(readme, "new") == f"intro\n{at_a_glance.START}\nnew\n{at_a_glance.END}\nrest\n"
     with pytest.raises(SystemExit):

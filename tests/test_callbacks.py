@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch as th
+from conftest import squashed_log_prob
 from gymnasium import spaces
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.logger import configure
@@ -19,6 +20,7 @@ from sb3_meso.callbacks import (
     PaperMetricsCallback,
     action_differences,
     action_smoothness,
+    entropy_terms,
     mean_q_min,
     policy_std,
 )
@@ -160,6 +162,41 @@ def test_callback_does_not_change_training():
     assert th.equal(train(True), train(False))
 
 
+@pytest.mark.parametrize("algo", [SAC, MeSO])
+def test_the_entropy_terms_drawn_for_the_metrics_leave_training_alone(algo):
+    """The log-probabilities' action draws give torch's generators back: the run is the run without the callback."""
+
+    def train(with_callback):
+        model = algo("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, seed=3, device="cpu")
+        eval_env = gym.make("Pendulum-v1", max_episode_steps=20)
+        callback = PaperMetricsCallback(eval_env, eval_freq=15, n_eval_episodes=1) if with_callback else None
+        model.learn(40, callback=callback)
+        return th.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
+
+    assert th.equal(train(True), train(False))
+
+
+def test_entropy_terms_by_hand():
+    model = MeSO("MlpPolicy", "Pendulum-v1", alpha_prime_weight=7.0, ent_coef="auto_0.5", seed=0, device="cpu")
+    model._current_progress_remaining = 0.25
+    observations = th.randn(64, 3, generator=th.Generator().manual_seed(0))
+    alpha, alpha_prime, log_prob = entropy_terms(model, observations)
+    assert alpha == pytest.approx(0.5) and alpha_prime == pytest.approx(0.5 * 7.0 * 0.25)
+    # The mean log-probability of the policy's own draws, from the same generator state, by hand
+    state = th.random.get_rng_state()
+    with th.no_grad():
+        mean, log_std, _ = model.actor.get_action_dist_params(observations)
+        noise = th.randn_like(mean)
+        gaussian = mean + log_std.exp() * noise
+    th.random.set_rng_state(state)
+    by_hand = squashed_log_prob(gaussian, mean, log_std.exp()).mean().item()
+    assert log_prob == pytest.approx(by_hand, rel=1e-5)
+    # SAC's critic target uses alpha itself; TD3 has no entropy terms
+    sac = SAC("MlpPolicy", "Pendulum-v1", ent_coef=0.2, seed=0, device="cpu")
+    assert entropy_terms(sac, observations)[:2] == pytest.approx((0.2, 0.2))
+    assert all(math.isnan(v) for v in entropy_terms(TD3("MlpPolicy", "Pendulum-v1", device="cpu"), observations))
+
+
 @pytest.mark.parametrize(
     ("algo", "has_std", "has_q"),
     [
@@ -180,6 +217,8 @@ def test_metrics_per_algorithm(algo, has_std, has_q, tmp_path):
     last = callback.records[-1]
     assert math.isnan(last["policy_std"]) != has_std
     assert math.isnan(last["q_min_mean"]) != has_q
+    # the entropy terms: for the max-entropy actor-critics (every one here with a critic, but TD3)
+    assert all(math.isnan(last[key]) != (has_q and algo is not TD3) for key in ("alpha", "alpha_prime", "log_prob_mean"))
     assert last["mean_ep_length"] == 50
     assert 0.0 <= last["action_smoothness"] <= 4.0  # Pendulum actions lie in [-2, 2]
 

@@ -181,6 +181,31 @@ def test_resume_continues_to_the_original_budget(tmp_path):
     assert [path.name for path in checkpoint_dirs(tmp_path / "run")] == ["checkpoint_400"]
 
 
+@pytest.mark.parametrize("case", ["meso", "meso_compiled", "ppo"])
+def test_a_run_paused_in_stages_equals_the_run_that_never_paused(case, tmp_path):
+    """learn(400) paused at 150 and 290 and resumed each time is learn(400): the stages keep the 400-step schedule."""
+    full = uninterrupted(case, "Pendulum-v1", tmp_path)
+    algo_class = CASES[case][0]
+    model = new_model(case, "Pendulum-v1")
+    with pytest.raises(checkpoint_module.TrainingPaused) as paused:
+        model.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "run", FREQ, pause_at=150))
+    # Off-policy: a rollout starts at every step; PPO's 64-step rollouts start at 192 first after 150
+    first_stage = 150 if case != "ppo" else 192
+    assert (paused.value.step, paused.value.total_timesteps, model.num_timesteps) == (first_stage, TOTAL, first_stage)
+    assert [path.name for path in checkpoint_dirs(tmp_path / "run")] == [f"checkpoint_{first_stage}"]
+    with pytest.raises(checkpoint_module.TrainingPaused) as paused:
+        resume(tmp_path / "run", algo_class, new_env("Pendulum-v1"), pause_at=290)
+    assert paused.value.step == (290 if case != "ppo" else 320)
+    resumed = resume(tmp_path / "run", algo_class, new_env("Pendulum-v1"))
+    assert resumed.num_timesteps == full.num_timesteps >= TOTAL
+    assert_same_run(full, resumed)
+
+
+def test_pause_at_must_be_a_step():
+    with pytest.raises(ValueError, match="`pause_at` must be None or an int >= 1"):
+        ExactCheckpointCallback("run", FREQ, pause_at=0)
+
+
 def test_the_buffer_is_saved_in_chunks_of_new_rows(tmp_path):
     model = new_model("meso", "Pendulum-v1")
     model.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))

@@ -6,8 +6,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import sb3_meso
-from sb3_meso.version import training_code_digest
+from sb3_meso.version import code_digest, is_training_code, training_code_digest
 
 PACKAGE_DIR = Path(sb3_meso.__file__).parent
 
@@ -163,21 +165,51 @@ def test_import_loads_no_compiler():
     assert result.stdout.split("\n")[:2] == ["[]", "False"]
 
 
-def test_the_training_code_digest_follows_the_training_code_only(tmp_path):
-    """A change to an algorithm changes the digest that run.json and checkpoints record; one to the report does not."""
-    package = tmp_path / "sb3_meso"
-    shutil.copytree(Path(sb3_meso.__file__).parent, package, ignore=shutil.ignore_patterns("__pycache__"))
+# The modules that only read, present, schedule or store results: an edit to them must keep the digest (a new module
+# is training code only once TRAINING_CODE names it, so this list says which modules were looked at and left out)
+NOT_TRAINING_CODE = {
+    "__init__.py",
+    "cli.py",
+    "enjoy.py",
+    "version.py",
+    "experiments/__init__.py",
+    "experiments/aggregate.py",
+    "experiments/backends.py",
+    "experiments/compare.py",
+    "experiments/grid.py",
+    "experiments/report.py",
+    "experiments/store.py",
+}
+PACKAGE_FILES = sorted(path.relative_to(PACKAGE_DIR).as_posix() for path in PACKAGE_DIR.rglob("*.py"))
 
-    def digest() -> str:
-        code = "from sb3_meso.version import training_code_digest; print(training_code_digest())"
-        run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
-        return run.stdout.strip()
 
-    original = digest()
-    assert original == training_code_digest()
-    with open(package / "experiments" / "report.py", "a") as file:
-        file.write("\n# a change to how results are read\n")
-    assert digest() == original
-    with open(package / "meso" / "meso.py", "a") as file:
-        file.write("\n# a change to the algorithm\n")
-    assert digest() != original
+def test_every_module_is_training_code_or_named_as_not():
+    assert {name for name in PACKAGE_FILES if not is_training_code(name)} == NOT_TRAINING_CODE
+    assert training_code_digest() == code_digest(PACKAGE_DIR)
+
+
+@pytest.fixture(scope="module")
+def package_copy(tmp_path_factory):
+    copy = tmp_path_factory.mktemp("package") / "sb3_meso"
+    shutil.copytree(PACKAGE_DIR, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    return copy
+
+
+@pytest.mark.parametrize("module", PACKAGE_FILES)
+def test_the_training_code_digest_follows_the_training_code_only(package_copy, module):
+    """An edit to a training module changes the digest that run.json and checkpoints record; any other edit does not."""
+    original = code_digest(package_copy)
+    path = package_copy / module
+    text = path.read_bytes()
+    try:
+        path.write_bytes(text + b"\n# an edit\n")
+        assert (code_digest(package_copy) != original) == (module not in NOT_TRAINING_CODE)
+    finally:
+        path.write_bytes(text)
+
+
+def test_the_digest_of_an_installed_package_is_the_source_s(tmp_path):
+    """The digest is computed the same way in another process, from the package's files."""
+    code = "from sb3_meso.version import code_digest, is_training_code, training_code_digest; print(training_code_digest())"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert run.stdout.strip() == training_code_digest()

@@ -326,6 +326,68 @@ def test_alpha_prime_follows_schedule(monkeypatch, schedule, ent_coef):
         assert progress[0] == pytest.approx(1 - 51 / 250) and alpha_prime[0] > 0.5 * weight * alpha[0]
 
 
+def horizon_model(**kwargs) -> MeSO:
+    return MeSO(
+        "MlpPolicy",
+        "Pendulum-v1",
+        alpha_prime_weight=3.0,
+        learning_starts=50,
+        batch_size=32,
+        policy_kwargs=dict(net_arch=[16]),
+        seed=0,
+        **kwargs,
+    )
+
+
+def learn_in_chunks(model: MeSO, chunks: list[int]) -> list[float]:
+    """``learn`` in chunks with ``reset_num_timesteps=False`` (SB3's way of training in pieces); alpha' of every step."""
+    logger = RecordingLogger()
+    model.set_logger(logger)
+    for i, chunk in enumerate(chunks):
+        model.learn(chunk, reset_num_timesteps=i == 0)
+    return [float(a_prime / a) for a, a_prime in zip(logger.history["ent_coef"], logger.history["alpha_prime"], strict=True)]
+
+
+def test_without_a_horizon_each_learn_call_restarts_alpha_prime_s_schedule():
+    """SB3's progress is that of the current learn(): chunked training anneals alpha' once per chunk."""
+    factors = learn_in_chunks(horizon_model(), [150, 150])
+    # Chunk 1 anneals to 0 over its 150 steps; chunk 2's progress starts again at 1 - 150/300 = 0.5
+    assert factors[99] == pytest.approx(3.0 * (1 - 150 / 150), abs=1e-6)
+    assert factors[100] == pytest.approx(3.0 * (1 - 151 / 300), rel=1e-6)
+
+
+def test_a_horizon_holds_across_chunked_learn_calls():
+    chunked = horizon_model(alpha_prime_horizon=300)
+    factors = learn_in_chunks(chunked, [150, 100, 50])
+    # Every gradient step t (51..300) on the one schedule 1 - t/300, whatever the chunks
+    expected = [3.0 * (1 - t / 300) for t in range(51, 301)]
+    assert factors == pytest.approx(expected, rel=1e-6, abs=1e-6)
+    # ... which is the schedule of one learn(300): the same parameters, bit for bit
+    whole = horizon_model()
+    whole.learn(300)
+    for (name, a), (_, b) in zip(chunked.policy.state_dict().items(), whole.policy.state_dict().items(), strict=True):
+        assert th.equal(a, b), name
+
+
+def test_a_horizon_longer_than_learn_s_budget_anneals_as_the_long_run():
+    """learn(200) of a 1000-step horizon is the first 200 steps of the 1000-step schedule, stopped early."""
+    factors = learn_in_chunks(horizon_model(alpha_prime_horizon=1000), [200])
+    assert factors == pytest.approx([3.0 * (1 - t / 1000) for t in range(51, 201)], rel=1e-6)
+    # Past the horizon alpha' stays at 0
+    model = horizon_model(alpha_prime_horizon=100)
+    model.num_timesteps = 150
+    assert model.alpha_prime_factor() == 0.0
+
+
+def test_the_horizon_is_saved_and_loaded(tmp_path):
+    horizon_model(alpha_prime_horizon=1_000_000).save(tmp_path / "model")
+    assert MeSO.load(tmp_path / "model").alpha_prime_horizon == 1_000_000
+
+
+def test_a_yaml_horizon_is_a_number_of_steps():
+    assert horizon_model(alpha_prime_horizon=1e6).alpha_prime_horizon == 1_000_000
+
+
 def test_alpha_prime_factor_method():
     model = MeSO("MlpPolicy", "Pendulum-v1", alpha_prime_weight=7.0, policy_kwargs=dict(net_arch=[8]))
     assert model.alpha_prime_factor(1.0) == 7.0
@@ -353,6 +415,9 @@ class ExplodingEnv(gym.Env):
         (dict(alpha_prime_weight=float("inf")), "`alpha_prime_weight`"),
         (dict(alpha_prime_schedule="cosine"), "`alpha_prime_schedule` must be one of ('linear', 'constant')"),
         (dict(alpha_prime_schedule=None), "`alpha_prime_schedule`"),
+        (dict(alpha_prime_horizon=0), "`alpha_prime_horizon` must be None or a whole number of steps >= 1"),
+        (dict(alpha_prime_horizon=1.5e3 + 0.5), "`alpha_prime_horizon`"),
+        (dict(alpha_prime_horizon="1e6"), "`alpha_prime_horizon`"),
         (dict(ratio_clip=(1.1, 1.2)), "`ratio_clip` must be a pair (lo, hi) of floats with 0 < lo <= 1 <= hi"),
         (dict(ratio_clip=(0.0, 1.2)), "0 < lo <= 1 <= hi"),
         (dict(ratio_clip=(0.8, 0.9)), "0 < lo <= 1 <= hi"),

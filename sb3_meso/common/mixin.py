@@ -116,6 +116,8 @@ class MeSOMixin:
     beta: float
     alpha_prime_weight: float
     alpha_prime_schedule: str | Schedule
+    # A model saved before the horizon existed follows learn()'s budget, as it did
+    alpha_prime_horizon: int | None = None
     ratio_clip: tuple[float, float]
     n_ratio_samples: int
     forward_kl_gradient: str
@@ -224,14 +226,19 @@ class MeSOMixin:
 
     def alpha_prime_factor(self, progress_remaining: float | None = None) -> float:
         """
-        ``alpha' / alpha = alpha_prime_weight * schedule(progress_remaining)`` (Appendix C, Table III).
+        ``alpha' / alpha = alpha_prime_weight * schedule(p)`` (Appendix C, Table III), where ``p`` is the paper's
+        ``1 - t/T``: with ``alpha_prime_horizon`` ``H``, ``max(0, 1 - num_timesteps / H)`` whatever ``learn``'s
+        budget and however many ``learn`` calls; without one, SB3's progress of the current ``learn``.
 
-        :param progress_remaining: 1 at the start of ``learn``, 0 at its end (default: the model's current
-            progress), clamped to ``[0, 1]``
+        :param progress_remaining: ``p`` to evaluate the factor at instead of the model's current one, clamped to
+            ``[0, 1]``
         :return: the factor that multiplies ``alpha`` in the critic target
         """
         if progress_remaining is None:
-            progress_remaining = self._current_progress_remaining
+            if self.alpha_prime_horizon is not None:
+                progress_remaining = parameters.horizon_progress(self.num_timesteps, self.alpha_prime_horizon)
+            else:
+                progress_remaining = self._current_progress_remaining
         progress_remaining = parameters.clamped_progress(progress_remaining)
         if self.alpha_prime_schedule == "linear":
             multiplier = progress_remaining

@@ -46,6 +46,15 @@ def _check_positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
+def _check_horizon(name: str, value: Any) -> int | None:
+    # YAML's ``1e6`` is a float: a whole number of steps is accepted as one
+    if value is None:
+        return None
+    if not _is_real_number(value) or not math.isfinite(value) or value < 1 or value != int(value):
+        raise ValueError(f"`{name}` must be None or a whole number of steps >= 1, got {value!r}")
+    return int(value)
+
+
 def _check_forward_kl_gradient(name: str, value: Any) -> str:
     if not isinstance(value, str) or value not in FORWARD_KL_GRADIENTS:
         raise ValueError(f"`{name}` must be one of {FORWARD_KL_GRADIENTS}, got {value!r}")
@@ -97,6 +106,15 @@ def _check_alpha_prime_schedule(name: str, schedule: Any) -> str | Schedule:
     )
 
 
+def horizon_progress(num_timesteps: int, horizon: int) -> float:
+    """
+    The progress remaining of a fixed horizon of ``horizon`` steps, ``1 - t/H`` (the paper's ``1 - t/T``), computed
+    as SB3 computes its own (so that ``H`` equal to ``learn``'s budget gives SB3's progress, bit for bit), clamped to
+    ``[0, 1]`` (see :func:`clamped_progress`).
+    """
+    return clamped_progress(1.0 - float(num_timesteps) / float(horizon))
+
+
 def clamped_progress(progress_remaining: float) -> float:
     """
     SB3's progress remaining, clamped to ``[0, 1]``: it goes below 0 when ``learn`` overshoots its budget (several
@@ -110,6 +128,7 @@ PARAMETER_CHECKS: dict[str, Callable[[str, Any], Any]] = {
     "beta": _check_non_negative,
     "alpha_prime_weight": _check_non_negative,
     "alpha_prime_schedule": _check_alpha_prime_schedule,
+    "alpha_prime_horizon": _check_horizon,
     "ratio_clip": _check_ratio_clip,
     "n_ratio_samples": _check_positive_int,
     "forward_kl_gradient": _check_forward_kl_gradient,

@@ -67,6 +67,8 @@ class GridSummary:
     :param skipped: runs already finished before this invocation (not redone)
     :param completed: runs that finished now
     :param failed: runs that raised, with their error message
+    :param paused: runs that reached their stage now (``--until``) and were paused there
+    :param at_stage: runs already paused at or past their stage before this invocation (not run on)
     :param wall_time_s: wall time of the invocation
     :param stopped: why the grid stopped before its end (the results folder could no longer be written), if it did
     """
@@ -74,6 +76,8 @@ class GridSummary:
     skipped: list[RunSpec] = dataclasses.field(default_factory=list)
     completed: list[RunSpec] = dataclasses.field(default_factory=list)
     failed: list[tuple[RunSpec, str]] = dataclasses.field(default_factory=list)
+    paused: list[RunSpec] = dataclasses.field(default_factory=list)
+    at_stage: list[RunSpec] = dataclasses.field(default_factory=list)
     wall_time_s: float = 0.0
     stopped: str | None = None
 
@@ -89,7 +93,7 @@ def available_cores() -> int:
 class _Reporter:
     """Grid progress: a rich progress bar (runs done, elapsed, time left) and one line per finished run."""
 
-    def __init__(self, todo: Sequence[RunSpec], n_done_before: int, console: Console):
+    def __init__(self, todo: Sequence[RunSpec], n_done_before: int, n_at_stage: int, console: Console):
         self.console = console
         self.total = len(todo)
         self.cost_left = sum(estimated_cost(spec) for spec in todo)
@@ -109,6 +113,8 @@ class _Reporter:
         self.task = self.progress.add_task("grid", total=self.total)
         if n_done_before:
             console.print(f"{n_done_before} run(s) already finished: not redone")
+        if n_at_stage:
+            console.print(f"{n_at_stage} run(s) already paused at their stage: not run on")
 
     def __enter__(self) -> _Reporter:
         self.progress.__enter__()
@@ -127,7 +133,9 @@ class _Reporter:
         left = elapsed / self.cost_done * max(self.cost_left, 0.0)
         # escape: an error's text ("[Errno 28] ...", a path "[/...") is not markup
         error = escape(str(info.get("error", "")))
-        status = "[green]ok[/green]" if info.get("status") == "ok" else f"[red]FAILED[/red] {error}"
+        status = {"ok": "[green]ok[/green]", "paused": f"[cyan]paused at step {info.get('paused_at')}[/cyan]"}.get(
+            str(info.get("status")), f"[red]FAILED[/red] {error}"
+        )
         self.console.print(
             f"[{self.done}/{self.total}] {escape(spec.name)}: {status} ({info.get('wall_time_s', 0.0):.0f}s); "
             f"elapsed {elapsed / 60:.1f} min, about {left / 60:.1f} min left",
@@ -138,6 +146,8 @@ class _Reporter:
 def _record(summary: GridSummary, reporter: _Reporter, spec: RunSpec, info: dict[str, Any]) -> None:
     if info.get("status") == "ok":
         summary.completed.append(spec)
+    elif info.get("status") == "paused":
+        summary.paused.append(spec)
     else:
         summary.failed.append((spec, str(info.get("error"))))
     reporter.finished(spec, info)
@@ -326,7 +336,8 @@ def _cell_conflicts(store: ResultsStore, specs: Sequence[RunSpec]) -> list[str]:
         elif differences := _differences(asked[cell_dir][1], wanted, "its first run in the grid has", "this one asks for"):
             conflicts.setdefault((asked[cell_dir][0], differences), []).append(f"seed {spec.seed} of the grid")
     for stored in store.runs():
-        if stored.ok and stored.info is not None and stored.path.parent in asked:
+        # A paused run counts: continuing it under other settings would start it over, losing its checkpoints
+        if (stored.ok or stored.paused) and stored.info is not None and stored.path.parent in asked:
             cell, wanted = asked[stored.path.parent]
             if differences := _differences(stored.settings, wanted, "the finished runs have", "this grid asks for"):
                 conflicts.setdefault((cell, differences), []).append(stored.path.name)
@@ -406,6 +417,9 @@ def run_grid(
             if stored is not None and stored.ok:
                 summary.skipped.append(spec)
                 continue
+            if stored is not None and stored.paused and spec.until and (stored.reached or 0) >= spec.until:
+                summary.at_stage.append(spec)
+                continue
             if stored is not None and stored.problems:
                 console.print(f"redoing {spec.name}: {'; '.join(stored.problems)}", highlight=False)
             # A local run's staging folder may hold the checkpoints of an attempt that a stop of compare left:
@@ -417,7 +431,7 @@ def run_grid(
             if checkpoint_dir is None and scheduler_address is None:
                 checkpoint_dir = store.root / DASK_CHECKPOINTS_DIR
             todo = [_with_checkpoint_dir(spec, checkpoint_dir) for spec in todo]
-        with _sigterm_interrupts(), _Reporter(todo, len(summary.skipped), console) as reporter:
+        with _sigterm_interrupts(), _Reporter(todo, len(summary.skipped), len(summary.at_stage), console) as reporter:
             if todo and backend == "local":
                 _run_processes(todo, store, min(n_workers or available_cores(), len(todo)), summary, reporter)
             elif todo:

@@ -27,6 +27,7 @@ Example (12288 steps: three of PPO's 4 x 1024-step rollouts on Pendulum-v1; the 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from typing import NoReturn
 
@@ -80,6 +81,16 @@ def make_parser() -> argparse.ArgumentParser:
         nargs="+",
         metavar="N|ENV=N",
         help="training steps, for every env (N) or one env (ENV=N); default: the zoo's n_timesteps for each env",
+    )
+    parser.add_argument(
+        "--until",
+        type=int,
+        default=None,
+        metavar="STEP",
+        help="take each run to this step of its budget and pause it there with an exact checkpoint, keeping the "
+        "schedule of the whole budget (alpha', learning-rate schedules): --n-timesteps 1000000 --until 200000 is the "
+        "1M run stopped at 200000; the same command with a later --until, or without, continues each paused run from "
+        "its checkpoint, bit for bit as if it never paused (default: run to the budget)",
     )
     parser.add_argument(
         "--eval-freq",
@@ -169,6 +180,16 @@ def main(argv: list[str] | None = None) -> None:
     errors: list[str] = check_counts(args.n_workers, args.n_threads, args.n_eval_episodes)
     if args.checkpoint_freq < 0:
         errors.append(f"--checkpoint-freq must be >= 0 (0: no checkpoints), got {args.checkpoint_freq}")
+    if args.until is not None:
+        if args.until < 1:
+            errors.append(f"--until must be a step >= 1, got {args.until}")
+        if args.checkpoint_freq == 0:
+            errors.append("--until pauses each run at an exact checkpoint: it needs --checkpoint-freq > 0")
+        if args.backend == "dask" and args.scheduler_address and not args.checkpoint_dir:
+            errors.append(
+                "--until on a dask cluster needs --checkpoint-dir, a folder every worker shares: a paused run's "
+                "checkpoints stay there until the next stage"
+            )
     hyperparams = parse_hyperparams(args.hyperparams, args.algos, errors)
     variants = parse_variants(args.variant, args.algos, errors)
     errors += validate_grid(args.algos, args.envs, hyperparams, variants)
@@ -201,7 +222,7 @@ def main(argv: list[str] | None = None) -> None:
         _refuse(console, [str(error)])
     if plan.refusals:
         _refuse(console, plan.refusals)
-    specs = plan.specs
+    specs = [dataclasses.replace(spec, until=args.until or 0) for spec in plan.specs]
     for warning in plan.warnings:
         console.print(f"[yellow]warning[/yellow]: {escape(warning)}", highlight=False)
     for env, evaluation in plan.evaluations.items():
@@ -228,9 +249,15 @@ def main(argv: list[str] | None = None) -> None:
             highlight=False,
         )
         sys.exit(130)
+    stage = ""
+    if args.until:
+        stage = (
+            f", {len(summary.paused)} paused now at step {args.until}, {len(summary.at_stage)} already paused there "
+            "(a later --until, or none, continues them)"
+        )
     console.print(
         f"done in {summary.wall_time_s / 60:.1f} min: {len(summary.completed)} run(s) finished now, "
-        f"{len(summary.skipped)} already finished, {len(summary.failed)} failed",
+        f"{len(summary.skipped)} already finished{stage}, {len(summary.failed)} failed",
         highlight=False,
     )
     store = ResultsStore(args.results_dir)

@@ -855,7 +855,10 @@ def estimated_cost(spec: RunSpec) -> float:
     Relative cost of a run, to order the grid and estimate the time left.
 
     :param spec: the run
-    :return: its budget, weighted by 4 for off-policy algorithms (one gradient step per env step)
+    :return: its budget (to its stage, with ``until``), weighted by 4 for off-policy algorithms (one gradient step per
+        env step)
     """
     steps = spec.n_timesteps or 1_000_000
+    if spec.until:
+        steps = min(steps, spec.until)
     return steps * (1.0 if spec.algo in ON_POLICY_ALGOS else 4.0)

@@ -187,27 +187,32 @@ def _nanmean(values: Sequence[float]) -> float:
 
 def load_runs(
     results_dir: str | os.PathLike,
+    at: int | None = None,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[tuple[Path, list[str]]]]:
     """
     Read every run of a results folder through :class:`~sb3_meso.experiments.store.ResultsStore`, which checks
-    each run's place in the layout and each finished run's files against its integrity record and its budget; then
-    keep the cells whose runs share one configuration (:func:`_pool_cells`).
+    each run's place in the layout and each finished or paused run's files against its integrity record and the
+    step it reached; keep the cells whose runs share one configuration (:func:`_pool_cells`); and read each run at
+    its stage (:func:`_at_stage`).
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
-    :return: the usable finished runs (their ``run.json`` plus ``evaluations`` as a DataFrame, ``action_diffs``
-        when present, and ``path``), the failed runs (their ``run.json`` and ``path``), and what was left out (its
-        folder and why): runs incomplete or damaged, and cells whose runs have different settings
+    :param at: the step to read every run at (its evaluations up to it); default: per cell, the largest step that
+        every run of the cell reached (a finished run reached its budget, a paused run the step it paused at)
+    :return: the usable finished and paused runs (their ``run.json`` plus ``evaluations`` as a DataFrame up to the
+        stage, ``action_diffs`` when present and of that stage, ``stage``, ``reached`` and ``path``), the failed runs
+        (their ``run.json`` and ``path``), and what was left out (its folder and why): runs incomplete or damaged,
+        cells whose runs have different settings, and runs that stopped before ``at``
     """
     finished, failed, incomplete = [], [], []
     for stored in ResultsStore(results_dir).runs():
         if stored.problems or stored.info is None:
             incomplete.append((stored.path, stored.problems))
             continue
-        if stored.info.get("status") != "ok":
+        if not (stored.ok or stored.paused):
             failed.append({**stored.info, "path": stored.path})
             continue
         # A variant (e.g. meso-pathwise) goes by its own name; "zoo_algo" keeps the algorithm it runs
-        info = {**stored.info, "path": stored.path, "zoo_algo": stored.info["algo"]}
+        info = {**stored.info, "path": stored.path, "zoo_algo": stored.info["algo"], "reached": stored.reached}
         info["algo"] = stored.info.get("variant") or stored.info["algo"]
         try:
             info["evaluations"] = _read_numbers(stored.path / EVALUATIONS_FILE, REPORTED_COLUMNS)
@@ -218,9 +223,59 @@ def load_runs(
         except (OSError, ValueError, pd.errors.ParserError) as error:
             incomplete.append((stored.path, [f"cannot be read: {type(error).__name__}: {error}"]))
             continue
+        if stored.ok:
+            # A run that trained past its budget (a rollout longer than the rest) is read whole
+            info["reached"] = max(info["reached"], int(info["evaluations"]["timesteps"].max()))
         finished.append((info, stored))
     pooled, mixed = _pool_cells(finished)
-    return pooled, failed, incomplete + mixed
+    staged, short = _at_stage(pooled, at)
+    return staged, failed, incomplete + mixed + short
+
+
+def _at_stage(runs: Sequence[dict[str, Any]], at: int | None) -> tuple[list[dict[str, Any]], list[tuple[Path, list[str]]]]:
+    """
+    The runs read at their stage: ``at``, or by default each cell's largest step that all of its runs reached;
+    each run's evaluations after it dropped, and its action differences kept only if they are of an evaluation
+    at or before it (the file holds the latest evaluation's only). A run that reached less than ``at`` is left out.
+
+    :return: the runs at their stage (``stage`` set), and those left out (folder, why)
+    """
+    cell_stage: dict[tuple[str, str], int] = {}
+    for run in runs:
+        cell = (run["env_id"], run["algo"])
+        cell_stage[cell] = min(cell_stage.get(cell, run["reached"]), run["reached"])
+    staged, short = [], []
+    for run in runs:
+        stage = at if at is not None else cell_stage[(run["env_id"], run["algo"])]
+        if run["reached"] < stage:
+            state = "paused" if run.get("status") == "paused" else "finished"
+            short.append((run["path"], [f"{state} at step {run['reached']}, before the stage {stage} (--at)"]))
+            continue
+        evaluations = run["evaluations"]
+        diffs = run["action_diffs"]
+        staged.append(
+            {
+                **run,
+                "stage": stage,
+                "evaluations": evaluations[evaluations["timesteps"] <= stage].reset_index(drop=True),
+                "action_diffs": diffs if diffs is not None and diffs["timesteps"].max() <= stage else None,
+            }
+        )
+    return staged, short
+
+
+def stage_text(runs: Sequence[dict[str, Any]]) -> str:
+    """
+    Where the runs are read in their schedules: ``at 200000 of 1000000 steps (20% of each run's schedule)``, or, when
+    cells differ, each stage and budget; empty when every run is read at its whole budget.
+    """
+    stages = sorted({(int(r["stage"]), int(r["n_timesteps"])) for r in runs})
+    if all(stage >= budget for stage, budget in stages):
+        return ""
+    if len(stages) == 1:
+        ((stage, budget),) = stages
+        return f"at {stage} of {budget} steps ({stage / budget:.0%} of each run's schedule)"
+    return "at " + ", ".join(f"{stage} of {budget}" for stage, budget in stages) + " steps of the runs' schedules"
 
 
 def _read_numbers(path: Path, columns: Sequence[str]) -> pd.DataFrame:
@@ -318,7 +373,8 @@ def summarize(runs: Sequence[dict[str, Any]]) -> pd.DataFrame:
     (:func:`did_not_train`).
 
     :param runs: finished runs from :func:`load_runs`
-    :return: columns ``env, algo, n_seeds, seeds, timesteps, final_return_mean, ci_low, ci_high, iqm,
+    :return: columns ``env, algo, n_seeds, seeds, timesteps, schedule`` (the runs' budget, which their schedules
+        follow), ``final_return_mean, ci_low, ci_high, iqm,
         action_smoothness, ctrl_reward, wall_time_s, final_return_min, final_return_max, trained_steps,
         gradient_steps, did_not_train`` (``ci_low``/``ci_high``: the bootstrap CI whatever the number of seeds; the
         Markdown table shows the range instead below ``MIN_SEEDS_FOR_CI`` seeds)
@@ -344,6 +400,7 @@ def _row_numbers(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "n_seeds": len(group),
         "seeds": " ".join(str(r["seed"]) for r in group),
         "timesteps": int(max(f["timesteps"] for f in finals)),
+        "schedule": int(max(r["n_timesteps"] for r in group)),
         "final_return_mean": float(np.mean(returns)),
         "ci_low": low,
         "ci_high": high,
@@ -410,13 +467,36 @@ CLAIMS = (
 CLAIM_MIN_SEEDS = 5
 
 
-def seed_measures(run: dict[str, Any]) -> dict[str, float]:
+def threshold_claim(threshold: float) -> Claim:
+    """The claim that A reaches a mean evaluation return of ``threshold`` in fewer steps than B (the paper's Humanoid)."""
+    return Claim(f"steps to a return of {threshold:g} fewer", f"steps_to_{threshold:g}", higher=False)
+
+
+def steps_to_threshold(run: dict[str, Any], threshold: float) -> tuple[float, bool]:
+    """
+    The first evaluation step at which a run's mean return is at or above ``threshold``, and whether it is censored:
+    a run that never reached it (by its stage) counts at the evaluation after its last one (``eval_freq`` later),
+    the earliest step it could still reach it at, so that it ranks after every run that reached it by then.
+
+    :return: the step, and ``True`` when the run did not reach the threshold
+    """
+    evaluations = run["evaluations"]
+    reached = evaluations.loc[evaluations["mean_return"] >= threshold, "timesteps"]
+    if len(reached):
+        return float(reached.iloc[0]), False
+    timesteps = evaluations["timesteps"]
+    # The run's evaluation interval (hand-made folders may not record it: then the last one's spacing)
+    interval = run.get("eval_freq") or (timesteps.iloc[-1] - timesteps.iloc[-2] if len(timesteps) > 1 else 1)
+    return float(timesteps.iloc[-1] + interval), True
+
+
+def seed_measures(run: dict[str, Any], thresholds: Sequence[float] = ()) -> dict[str, float]:
     """
     One run's value of each claim's measure: the last evaluation's return, action smoothness, control reward and
     policy std, and the Q spikiness, the standard deviation of the changes of the replay batch's mean ``Qmin``
     from one evaluation to the next over training (a spike is a large jump; a steady rise is not), absolute and
     relative to the Q level (divided by the mean ``|Qmin|`` over the same evaluations: a swing of 10 is large at a Q
-    of 20 and small at a Q of 2000).
+    of 20 and small at a Q of 2000); and the steps to each return threshold given (:func:`steps_to_threshold`).
     """
     evaluations = run["evaluations"]
     final = evaluations.iloc[-1]
@@ -431,6 +511,7 @@ def seed_measures(run: dict[str, Any]) -> dict[str, float]:
         "policy_std": float(final["policy_std"]),
         "q_spikiness": spikiness,
         "q_spikiness_relative": spikiness / q_level if q_level > 0 else math.nan,
+        **{threshold_claim(t).measure: steps_to_threshold(run, t)[0] for t in thresholds},
     }
 
 
@@ -489,34 +570,54 @@ class ClaimRow:
 
 
 def claim_rows(
-    runs: Sequence[dict[str, Any]], algo: str, baseline: str, comparison: Any
+    runs: Sequence[dict[str, Any]],
+    algo: str,
+    baseline: str,
+    comparison: Any,
+    thresholds: Sequence[tuple[str, float]] = (),
 ) -> tuple[list[ClaimRow], list[ClaimRow]]:
     """
     The claims of ``algo`` against ``baseline``: one row per task and claim, and one per claim across tasks.
 
-    :param runs: the finished runs that trained
+    :param runs: the finished (or paused) runs that trained, at their stage
     :param comparison: ``comparison(algo, baseline, claim)``: the claim's :class:`~sb3_meso.experiments.aggregate.Comparison`
         across every task of ``runs``
+    :param thresholds: ``(env, return)`` pairs: on that task, also the claim that ``algo`` reaches the return in
+        fewer steps (:func:`steps_to_threshold`; per task only)
     :return: the per-task rows and the aggregate rows
     """
     rows = []
     envs = sorted({r["env_id"] for r in runs})
     for env in envs:
         env_runs = [r for r in runs if r["env_id"] == env]
-        group = {name: [seed_measures(r) for r in env_runs if r["algo"] == name] for name in (algo, baseline)}
+        env_thresholds = [t for name, t in thresholds if name == env]
+        cells = {
+            name: sorted((r for r in env_runs if r["algo"] == name), key=lambda r: r["seed"]) for name in (algo, baseline)
+        }
+        group = {name: [seed_measures(r, env_thresholds) for r in cell] for name, cell in cells.items()}
         if not group[algo] or not group[baseline]:
             rows.append(
                 ClaimRow(env, Claim("(all)", "", True), "n/a", f"no finished runs of {algo if not group[algo] else baseline}")
             )
             continue
-        steps = max(int(r["evaluations"]["timesteps"].iloc[-1]) for r in env_runs if r["algo"] in (algo, baseline))
-        for claim in CLAIMS:
+        pair_runs = [*cells[algo], *cells[baseline]]
+        stage = stage_text(pair_runs)
+        steps = stage or f"{max(int(r['evaluations']['timesteps'].iloc[-1]) for r in pair_runs)} steps"
+        judged: list[tuple[Claim, float | None]] = [(claim, None) for claim in CLAIMS]
+        judged += [(threshold_claim(t), t) for t in env_thresholds]
+        for claim, threshold in judged:
             values = {name: [m[claim.measure] for m in measures] for name, measures in group.items()}
             verdict, numbers = claim_verdict(values[algo], values[baseline], claim.higher)
+            if threshold is not None:
+                censored = {name: sum(steps_to_threshold(r, threshold)[1] for r in cell) for name, cell in cells.items()}
+                numbers += (
+                    f"; not reached by {censored[algo]} of {len(cells[algo])} vs {censored[baseline]} of "
+                    f"{len(cells[baseline])} seeds (counted at their next evaluation)"
+                )
             p_value = math.nan
             if verdict in JUDGED:
                 p_value = overlap_p_value(*([v for v in values[name] if not math.isnan(v)] for name in (algo, baseline)))
-            rows.append(ClaimRow(f"{env} ({steps} steps)", claim, verdict, numbers, p_value))
+            rows.append(ClaimRow(f"{env} ({steps})", claim, verdict, numbers, p_value))
     totals = [
         ClaimRow(f"across {len(envs)} task{'s' * (len(envs) > 1)}", claim, result.verdict, result.text)
         for claim in CLAIMS
@@ -1045,16 +1146,22 @@ def aggregate_lines(
     return lines
 
 
-def claims_lines(runs: Sequence[dict[str, Any]], pairs: Sequence[tuple[str, str]], comparison: Any) -> list[str]:
+def claims_lines(
+    runs: Sequence[dict[str, Any]],
+    pairs: Sequence[tuple[str, str]],
+    comparison: Any,
+    thresholds: Sequence[tuple[str, float]] = (),
+) -> list[str]:
     """
     The claims section: its rules, the number of cells it judges, and one table per pair with its Holm column.
 
     :param runs: the finished runs that trained
     :param pairs: ``(algo, baseline)`` pairs with runs
     :param comparison: as :func:`_comparisons` returns it, for ``runs``
+    :param thresholds: ``(env, return)`` pairs of the steps-to-threshold claims (see :func:`claim_rows`)
     :return: the Markdown lines (without the lines for pairs that have no runs)
     """
-    tables = [(algo, baseline, *claim_rows(runs, algo, baseline, comparison)) for algo, baseline in pairs]
+    tables = [(algo, baseline, *claim_rows(runs, algo, baseline, comparison, thresholds)) for algo, baseline in pairs]
     judged = [row for _, _, rows, _ in tables for row in rows if row.judged]
     for row, rejected in zip(judged, aggregate.holm_rejections([row.p_value for row in judged]), strict=True):
         row.holm = f"**{row.verdict}**" if rejected else "**inconclusive**"
@@ -1066,7 +1173,9 @@ def claims_lines(runs: Sequence[dict[str, Any]], pairs: Sequence[tuple[str, str]
         f"**contradicted** when they separate the other way, **inconclusive** when they overlap; below "
         f"{CLAIM_MIN_SEEDS} seeds per side the numbers (a range, not a CI) are shown with no verdict. Measured at the "
         "last evaluation (Q spikiness: over all evaluations), at the steps shown, which may be far below the paper's "
-        "1M. Runs that did not train (0 gradient steps) are left out.",
+        "1M. Runs that did not train (0 gradient steps) are left out. Steps to a return threshold (where asked): "
+        "the first evaluation at or above it; a run that did not reach it counts at the evaluation after its last, "
+        "the earliest it could still reach it at, so it ranks after every run that did.",
         "",
         f"**{len(judged)} per-task cells are judged** here (every pair together): if no claim were true, about "
         f"{len(judged) * alpha:.1f} of them would still separate by chance at a 5% error rate per cell (fewer with "
@@ -1091,6 +1200,8 @@ def write_report(
     results_dir: str | os.PathLike,
     output_dir: str | os.PathLike | None = None,
     claims: Sequence[tuple[str, str]] = (("meso", "sac"),),
+    at: int | None = None,
+    thresholds: Sequence[tuple[str, float]] = (),
 ) -> tuple[Path, list[tuple[Path, list[str]]]]:
     """
     Write ``report.md``, ``summary.csv`` and the figures, each as a new file (a symbolic link in the place of one,
@@ -1099,20 +1210,28 @@ def write_report(
     :param results_dir: the folder ``sb3-meso compare`` wrote
     :param output_dir: where to write (default: ``results_dir``)
     :param claims: ``(algorithm, baseline)`` pairs whose claims table to write (a pair without runs gets a line saying so)
+    :param at: judge every run at this step of its schedule (default: each cell at the largest step all of its runs
+        reached; see :func:`load_runs`)
+    :param thresholds: ``(env, return)`` pairs: also judge the steps each run took to that mean return on that task
     :return: the path of ``report.md``, and what was left out (folder, reasons): runs incomplete or damaged, and
         cells whose runs have different settings
     :raises SystemExit: with a one-line message, when ``results_dir`` is not a folder or holds no usable finished
         run (nothing is written)
     :raises OSError: the output cannot be written
+    :raises ValueError: a threshold names a task without runs (nothing is written)
     """
     results_dir = Path(results_dir)
     if not results_dir.is_dir():
         raise SystemExit(f"sb3-meso report: {results_dir} is not a folder (nothing was written)")
     output_dir = Path(output_dir) if output_dir is not None else results_dir
-    runs, failed, incomplete = load_runs(results_dir)
+    runs, failed, incomplete = load_runs(results_dir, at)
     if not runs:
         reasons = "".join(f"\n  {path}: {'; '.join(problems)}" for path, problems in incomplete)
         raise SystemExit(f"sb3-meso report: no usable finished runs under {results_dir}{reasons}")
+    if unknown := sorted({env for env, _ in thresholds} - {r["env_id"] for r in runs}):
+        raise ValueError(f"--threshold names {', '.join(unknown)}, which has no usable runs in {results_dir}")
+    stage = stage_text(runs)
+    in_stage = f" ({stage})" if stage else ""
     figures = _figures_folder(output_dir)
     # A link in the place of figures/ (now replaced) is the report's own output, not a run the results folder lacks
     incomplete = [(path, problems) for path, problems in incomplete if path != figures]
@@ -1127,7 +1246,7 @@ def write_report(
             trained,
             "mean_return",
             "mean eval return",
-            "Fig. 4: learning curves (mean over seeds)",
+            f"Fig. 4: learning curves (mean over seeds){in_stage}",
             figures / FIGURE_FILES["curves"],
         )
         std_runs = [r for r in trained if r["evaluations"]["policy_std"].notna().any()]
@@ -1136,25 +1255,39 @@ def write_report(
             trained,
             "policy_std",
             "mean policy std",
-            "Fig. 6: policy std (replay batch; on-policy: eval states), one row of panels per kind of policy (a std "
-            "means something else in each): " + "; ".join(f"{label}: {', '.join(algos)}" for label, algos in families),
+            f"Fig. 6: policy std{in_stage} (replay batch; on-policy: eval states), one row of panels per kind of policy "
+            "(a std means something else in each): " + "; ".join(f"{label}: {', '.join(algos)}" for label, algos in families),
             figures / FIGURE_FILES["std"],
             rows=families,
         )
         _plot_over_training(
-            trained, "q_min_mean", "mean Qmin(s, a)", "Fig. 7: Q estimate over a replay batch", figures / FIGURE_FILES["q"]
+            trained,
+            "q_min_mean",
+            "mean Qmin(s, a)",
+            f"Fig. 7: Q estimate over a replay batch{in_stage}",
+            figures / FIGURE_FILES["q"],
         )
         for env in table["env"].unique():
             _plot_heatmap(trained, env, figures / heatmap_file(env))
 
     rel = os.path.relpath(figures, output_dir)
     untrained = sorted(f"`{r['algo']}/{r['env_id']}/{r['seed']}`" for r in runs if did_not_train(r))
+    n_paused = sum(r.get("status") == "paused" for r in runs)
     lines = [
         "# sb3-meso comparison report",
         "",
-        f"Results: `{results_dir}`: {len(runs)} finished run(s), {len(failed)} failed, "
+        f"Results: `{results_dir}`: {len(runs) - n_paused} finished run(s), {n_paused} paused, {len(failed)} failed, "
         f"{len(incomplete)} incomplete or damaged (left out).",
         "",
+    ]
+    if stage:
+        lines += [
+            f"**Read {stage}**: every measure below is of the evaluations up to that step, in runs whose schedules "
+            "(alpha', learning-rate schedules) are those of their whole budget: the runs stopped early, not runs of a "
+            "shorter budget.",
+            "",
+        ]
+    lines += [
         "Final return: mean over seeds of the deterministic policy's mean return at the last evaluation (after the "
         f"whole budget); 95% CI: percentile bootstrap over seeds ({N_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}), "
         f"from {MIN_SEEDS_FOR_CI} seeds on; with fewer seeds, the range [min, max] of the seeds instead, labelled "
@@ -1188,7 +1321,7 @@ def write_report(
             warnings.simplefilter("ignore", RuntimeWarning)
             lines += aggregate_lines(trained, runs, pairs, comparison, figures, rel)
     if pairs or without_runs:
-        lines += claims_lines(trained, pairs, comparison) if pairs else ["## The paper's claims", ""]
+        lines += claims_lines(trained, pairs, comparison, thresholds) if pairs else ["## The paper's claims", ""]
         for line in without_runs:
             lines += [line, ""]
     lines += [
@@ -1237,6 +1370,22 @@ def main(argv: list[str] | None = None) -> None:
         help="pairs whose claims table to write (default: %(default)s); names as in the report, variants included",
     )
     parser.add_argument(
+        "--at",
+        type=int,
+        default=None,
+        metavar="STEP",
+        help="judge every run at this step of its schedule, on its evaluations up to it; runs that stopped before it "
+        "are left out and listed (default: each cell at the largest step all of its runs reached)",
+    )
+    parser.add_argument(
+        "--threshold",
+        nargs="+",
+        default=[],
+        metavar="ENV=RETURN",
+        help="also judge the steps to a mean evaluation return on a task (e.g. Humanoid-v5=5000; repeatable): a run "
+        "that did not reach it counts at its next evaluation, after every run that did",
+    )
+    parser.add_argument(
         "--strict",
         action="store_true",
         help="exit with status 1 if any run is incomplete or damaged, or a cell mixes settings (left out either way)",
@@ -1248,8 +1397,22 @@ def main(argv: list[str] | None = None) -> None:
         if not sep or not algo or not baseline:
             parser.error(f"--claims: {item!r} is not ALGO:BASELINE")
         pairs.append((algo, baseline))
+    if args.at is not None and args.at < 0:
+        parser.error(f"--at must be a step >= 0, got {args.at}")
+    thresholds = []
+    for item in args.threshold:
+        env, sep, value = item.rpartition("=")
+        try:
+            threshold = float(value)
+        except ValueError:
+            threshold = math.nan
+        if not sep or not env or not math.isfinite(threshold):
+            parser.error(f"--threshold: {item!r} is not ENV=RETURN (a number)")
+        thresholds.append((env, threshold))
     try:
-        report, incomplete = write_report(args.results_dir, args.output_dir, pairs)
+        report, incomplete = write_report(args.results_dir, args.output_dir, pairs, args.at, thresholds)
+    except ValueError as error:
+        raise SystemExit(f"sb3-meso report: {error} (nothing was written)") from None
     except OSError as error:
         # An output folder that is a file, below a file or read-only: one line, as for an unusable results folder
         output = args.output_dir or args.results_dir

@@ -43,6 +43,8 @@ RUN_TMP_PREFIX = "sb3_meso_run_"
 COMMITTED = ""
 # Beside a run's checkpoints: the settings of the run they belong to (a resume under other settings is refused)
 CHECKPOINT_SETTINGS_FILE = "run_settings.json"
+# Beside a run's checkpoints: the stages (attempts) of the run so far, each with the machine it ran on
+STAGES_FILE = "stages.json"
 
 
 class RunRetried(RuntimeError):
@@ -71,6 +73,9 @@ class RunSpec:
         folder; 0: none); a run that was stopped resumes from its latest one (``sb3_meso.checkpoint``)
     :param checkpoint_dir: where the checkpoints go instead (``""``: the staging folder): on dask, a folder every
         worker reads and writes, so that the run of a worker that died resumes on the next
+    :param until: pause the run at this step (``0``: run to the budget), with an exact checkpoint there: the run
+        keeps the schedule of its whole budget ``n_timesteps`` (``alpha'``, learning-rate schedules, SB3's progress),
+        and a later invocation continues it from the checkpoint, to a later stage or to its end
     """
 
     algo: str
@@ -87,6 +92,7 @@ class RunSpec:
     variant: str = ""
     checkpoint_freq: int = 0
     checkpoint_dir: str = ""
+    until: int = 0
 
     @property
     def label(self) -> str:
@@ -141,7 +147,9 @@ def _experiment_manager(spec: RunSpec, out_dir: Path) -> Any:
     from sb3_meso.zoo import default_conf_file, register_meso_in_zoo
 
     register_meso_in_zoo()
-    args = argparse.Namespace(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name != "variant"})
+    args = argparse.Namespace(
+        **{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name not in ("variant", "until")}
+    )
     return ExperimentManager(
         args,
         spec.algo,
@@ -159,16 +167,47 @@ def _experiment_manager(spec: RunSpec, out_dir: Path) -> Any:
     )
 
 
+def cpu_model() -> str:
+    """The CPU's model name as the operating system reports it (``platform.processor()`` where it does not)."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def _stage_record(started_at: str, start: float, from_step: int, reached: int) -> dict[str, Any]:
+    """One attempt of a run: the steps it covered, when, how long, and on which machine."""
+    return {
+        "from_step": from_step,
+        "reached": reached,
+        "started_at": started_at,
+        "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "wall_time_s": time.perf_counter() - start,
+        "host": socket.gethostname(),
+        "cpu": cpu_model(),
+    }
+
+
 def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     """
     Train one run into ``out_dir`` with the zoo's ExperimentManager, from its latest exact checkpoint there if it
-    has one; return the hyperparameters used, and the resume when there was one.
+    has one, to its budget or, with ``spec.until``, to that stage (the run is then paused, its checkpoints kept);
+    return the hyperparameters used, the resume when there was one, and the run's stages.
     """
     import torch as th
 
     from sb3_meso.callbacks import PaperMetricsCallback
-    from sb3_meso.checkpoint import CheckpointError, ExactCheckpointCallback, checkpoint_dirs, load_checkpoint
+    from sb3_meso.checkpoint import (
+        CheckpointError,
+        ExactCheckpointCallback,
+        TrainingPaused,
+        checkpoint_dirs,
+        load_checkpoint,
+    )
 
+    started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    start = time.perf_counter()
     th.set_num_threads(spec.n_threads)
     if os.environ.get(FAIL_ENV_VAR) == spec.name:
         raise RuntimeError(f"failure injected by {FAIL_ENV_VAR}={spec.name}")
@@ -194,6 +233,7 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     info: dict[str, Any] = {}
     checkpoint_path = Path(spec.checkpoint_dir) if spec.checkpoint_dir else out_dir / CHECKPOINTS_DIR
     checkpoints = None
+    pause_at = spec.until or None
     # What the checkpoints record of their run, and what a resume must match (read only where there are checkpoints)
     settings = StoredRun(out_dir, expected_info(spec)).settings if spec.checkpoint_freq > 0 else {}
     if spec.checkpoint_freq > 0 and checkpoint_dirs(checkpoint_path):
@@ -206,18 +246,32 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
             print(f"not resuming: {error}; the run starts from step 0")
             info["checkpoint_refused"] = str(error)
             shutil.rmtree(checkpoint_path)
-    if checkpoints is not None:
-        checkpoints.checkpoint_freq = spec.checkpoint_freq
-        print(f"resuming from the exact checkpoint at step {model.num_timesteps}")
-        exp_manager.callbacks.append(checkpoints)
-        _learn_rest(exp_manager, model)
-        info["resumed"] = checkpoints.resumes
-    else:
-        if spec.checkpoint_freq > 0:
-            checkpoint_path.mkdir(parents=True, exist_ok=True)
-            (checkpoint_path / CHECKPOINT_SETTINGS_FILE).write_text(json.dumps(settings, indent=1, sort_keys=True))
-            exp_manager.callbacks.append(ExactCheckpointCallback(checkpoint_path, spec.checkpoint_freq, [metrics]))
-        exp_manager.learn(model)
+    stages = _read_stages(checkpoint_path) if checkpoints is not None else []
+    from_step = int(model.num_timesteps) if checkpoints is not None else 0
+    try:
+        if checkpoints is not None:
+            checkpoints.checkpoint_freq = spec.checkpoint_freq
+            checkpoints.pause_at = pause_at
+            print(f"resuming from the exact checkpoint at step {model.num_timesteps}")
+            exp_manager.callbacks.append(checkpoints)
+            info["resumed"] = checkpoints.resumes
+            _learn_rest(exp_manager, model)
+        else:
+            if spec.checkpoint_freq > 0:
+                checkpoint_path.mkdir(parents=True, exist_ok=True)
+                (checkpoint_path / CHECKPOINT_SETTINGS_FILE).write_text(json.dumps(settings, indent=1, sort_keys=True))
+                exp_manager.callbacks.append(
+                    ExactCheckpointCallback(checkpoint_path, spec.checkpoint_freq, [metrics], pause_at=pause_at)
+                )
+            exp_manager.learn(model)
+    except TrainingPaused as paused:
+        print(f"paused: {paused}")
+        metrics.eval_env.close()
+        stages.append(_stage_record(started_at, start, from_step, paused.step))
+        # Beside the checkpoints, so that the next stage's run.json lists every stage
+        (checkpoint_path / STAGES_FILE).write_text(json.dumps(stages, indent=1))
+        info.update(status="paused", paused_at=paused.step, trained_steps=paused.step, gradient_steps=_gradient_steps(model))
+        return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), "stages": stages, **info}
     # ExperimentManager.learn swallows KeyboardInterrupt: an interrupted run must not count as finished.
     if model.num_timesteps < exp_manager.n_timesteps:
         raise KeyboardInterrupt(f"training stopped at {model.num_timesteps} of {exp_manager.n_timesteps} steps")
@@ -227,7 +281,20 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     # The checkpoints served their purpose; a finished run's folder holds its results only
     shutil.rmtree(checkpoint_path, ignore_errors=True)
     info["trained_steps"], info["gradient_steps"] = int(model.num_timesteps), _gradient_steps(model)
-    return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), **info}
+    stages.append(_stage_record(started_at, start, from_step, int(model.num_timesteps)))
+    return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), "stages": stages, **info}
+
+
+def _read_stages(checkpoint_path: Path) -> list[dict[str, Any]]:
+    """The stages recorded beside a run's checkpoints (none before its first pause)."""
+    try:
+        stages = json.loads((checkpoint_path / STAGES_FILE).read_text())
+    except FileNotFoundError:
+        return []
+    except (OSError, ValueError) as error:
+        # The record of the earlier stages is lost, not their work: say so where the stages would be
+        return [{"unreadable": f"{STAGES_FILE}: {type(error).__name__}: {error}"}]
+    return stages if isinstance(stages, list) else [{"unreadable": f"{STAGES_FILE}: not a list"}]
 
 
 def _check_checkpoint_settings(checkpoint_path: Path, settings: dict[str, str]) -> None:
@@ -359,7 +426,8 @@ def execute_run(spec: RunSpec, out_dir: str | os.PathLike) -> dict[str, Any]:
 
     :param spec: the run
     :param out_dir: the folder to write into
-    :return: the content of ``run.json``, without the integrity record (the store adds it when it commits the run)
+    :return: the content of ``run.json``, without the integrity record (the store adds it when it commits the run):
+        ``status`` ``"ok"`` (finished), ``"paused"`` (at ``spec.until``, its checkpoints kept) or ``"error"``
     """
     out_dir = Path(out_dir)
     info = base_info(spec)
@@ -367,8 +435,7 @@ def execute_run(spec: RunSpec, out_dir: str | os.PathLike) -> dict[str, Any]:
     start = time.perf_counter()
     with open(out_dir / LOG_FILE, "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:
-            info.update(_train(spec, out_dir))
-            info["status"] = "ok"
+            info.update({"status": "ok", **_train(spec, out_dir)})
         except Exception as e:
             info["status"] = "error"
             info["error"] = f"{type(e).__name__}: {e}"

@@ -9,6 +9,10 @@ Layout::
                                                 log.txt, zoo/ (the zoo's own output)
     <results>/<env>/<algo>/seed_<seed>.partial  a run in flight, or one a stop interrupted (a rerun resumes it)
 
+A committed run is finished (``status`` ``ok``), failed (``error``), or **paused** (``paused``): stopped at a stage
+of its budget (``compare --until``) with its exact checkpoints in ``checkpoints/``, which a later invocation
+continues from. A paused run's files are checked as a finished run's, against the step it paused at.
+
 ``<env>`` is the environment id with the ``/`` of a namespace written ``+`` (``ns/Env-v0`` is ``ns+Env-v0``, see
 :func:`env_folder`), ``<algo>`` the algorithm's or variant's name. Nothing is written or deleted through a symbolic
 link below ``<results>`` (:class:`ResultsFolderUnusable`).
@@ -16,7 +20,7 @@ link below ``<results>`` (:class:`ResultsFolderUnusable`).
 A run is written into its ``.partial`` folder, its ``run.json`` (with the integrity record) is written last, and the
 folder is renamed into place: a run folder without ``run.json`` never exists. The integrity record lists the size,
 SHA-256 and row count of the run's CSV files and the last evaluation's timestep; a run counts as finished only when
-its record matches the files on disk and its last evaluation reached the run's budget.
+its record matches the files on disk and its last evaluation reached the run's budget (a paused run's: its stage).
 """
 
 from __future__ import annotations
@@ -75,9 +79,14 @@ PER_RUN_KEYS = frozenset(
         "checkpoint_dir",
         "resumed",
         "checkpoint_refused",
+        # how far one invocation takes a run (compare --until): the stage, not the experiment, whose schedule is
+        # the budget's
+        "until",
         # what a run did, not what it was asked to do
         "trained_steps",
         "gradient_steps",
+        "paused_at",
+        "stages",
     }
 )
 # Settings that run.json did not record before they existed, with the value such runs had: a run written then is
@@ -134,6 +143,18 @@ class StoredRun:
     def ok(self) -> bool:
         """A finished run whose files match its integrity record and reach its budget."""
         return not self.problems and self.info is not None and self.info.get("status") == "ok"
+
+    @property
+    def paused(self) -> bool:
+        """A paused run whose files match its integrity record and reach the step it paused at."""
+        return not self.problems and self.info is not None and self.info.get("status") == "paused"
+
+    @property
+    def reached(self) -> int | None:
+        """The step a usable run reached: a finished run's budget, a paused run's stage (``None`` otherwise)."""
+        if self.ok:
+            return int(self.info["n_timesteps"])  # type: ignore[index]
+        return int(self.info["paused_at"]) if self.paused else None  # type: ignore[index]
 
     @property
     def settings(self) -> dict[str, str]:
@@ -243,8 +264,15 @@ def _is_file_record(record: Any) -> bool:
 
 
 def _field_problems(info: dict[str, Any]) -> list[str]:
-    """What a finished run's ``run.json`` lacks of the fields a reader relies on: the budget and the wall time."""
+    """
+    What a finished or paused run's ``run.json`` lacks of the fields a reader relies on: the budget, the wall time,
+    and a paused run's stage.
+    """
     found = []
+    if info.get("status") == "paused":
+        stage = info.get("paused_at")
+        if type(stage) is not int or stage < 1:
+            found.append(f"{RUN_FILE}: a paused run whose paused_at is {stage!r:.40}, not a step")
     budget = info.get("n_timesteps")
     if budget is None:
         # Without it (and without an integrity record, in old runs) a run cut after any evaluation would pass
@@ -531,7 +559,7 @@ class ResultsStore:
         except ValueError as error:
             return StoredRun(path, None, [f"{RUN_FILE}: not valid JSON ({error})"])
         found = self._layout_problems(path, info)
-        if not found and info.get("status") == "ok":
+        if not found and info.get("status") in ("ok", "paused"):
             found = self.problems(path, info)
         return StoredRun(path, info, found)
 
@@ -560,10 +588,10 @@ class ResultsStore:
     @staticmethod
     def problems(path: Path, info: dict[str, Any]) -> list[str]:
         """
-        Why a finished run cannot be used: its ``run.json`` lacks its budget or wall time, its integrity record
-        is malformed or names a file outside the run folder, its files are symbolic links, differ from the record,
-        cannot be read, cut a row, repeat an evaluation, or stop before the budget. Runs written before sb3-meso
-        recorded integrity are checked for the rest.
+        Why a finished (or paused) run cannot be used: its ``run.json`` lacks its budget or wall time, its integrity
+        record is malformed or names a file outside the run folder, its files are symbolic links, differ from the
+        record, cannot be read, cut a row, repeat an evaluation, or stop before the budget (a paused run's: before
+        the step it paused at). Runs written before sb3-meso recorded integrity are checked for the rest.
 
         :param path: the run's folder
         :param info: its ``run.json``
@@ -584,11 +612,14 @@ class ResultsStore:
             return [*found, f"{EVALUATIONS_FILE}: missing or unreadable"]
         except ValueError as error:
             return [*found, str(error)]
-        budget = info.get("n_timesteps")
+        paused = info.get("status") == "paused"
+        reached = info.get("paused_at") if paused else info.get("n_timesteps")
         if not timesteps:
             found.append(f"{EVALUATIONS_FILE}: no evaluation")
         elif any(later <= earlier for earlier, later in itertools.pairwise(timesteps)):
             found.append(f"{EVALUATIONS_FILE}: evaluations repeat or go back in time (duplicate rows)")
-        elif type(budget) is int and timesteps[-1] < budget:
-            found.append(f"{EVALUATIONS_FILE}: last evaluation at step {timesteps[-1]}, before the budget {budget}")
+        elif type(reached) is int and timesteps[-1] < reached and not paused:
+            found.append(f"{EVALUATIONS_FILE}: last evaluation at step {timesteps[-1]}, before the budget {reached}")
+        elif type(reached) is int and timesteps[-1] > reached and paused:
+            found.append(f"{EVALUATIONS_FILE}: an evaluation at step {timesteps[-1]}, past the step {reached} it paused at")
         return found

@@ -80,6 +80,10 @@ class MeSO(MeSOMixin, SAC):
     :param alpha_prime_schedule: the annealing factor of ``alpha'``: ``"linear"`` (``progress_remaining``,
         i.e. the paper's ``1 - t/T``), ``"constant"`` (1), or a callable ``progress_remaining -> multiplier``
         (an SB3 ``Schedule``).
+    :param alpha_prime_horizon: the paper's ``T`` in ``1 - t/T``, in environment steps: the schedule's progress is
+        ``max(0, 1 - num_timesteps / alpha_prime_horizon)`` whatever ``learn``'s budget and across several ``learn``
+        calls (``reset_num_timesteps=False``). ``None`` (default): the progress of the current ``learn`` call, SB3's
+        ``progress_remaining``. The paper's runs: ``1_000_000``. Must be None or an int >= 1.
     :param ratio_clip: ``(lo, hi)`` bounds of the importance ratio ``pi_Q(a|s) / pi(a|s)``,
         with ``0 < lo <= 1 <= hi``. Paper: ``(0.8, 1.2)``.
     :param n_ratio_samples: number ``K`` of actions per state used for the self-normalised estimate of
@@ -146,6 +150,7 @@ class MeSO(MeSOMixin, SAC):
         beta: float = 0.7,
         alpha_prime_weight: float = 1.0,
         alpha_prime_schedule: str | Schedule = "linear",
+        alpha_prime_horizon: int | None = None,
         ratio_clip: tuple[float, float] = (0.8, 1.2),
         n_ratio_samples: int = 2,
         forward_kl_gradient: str = "score",

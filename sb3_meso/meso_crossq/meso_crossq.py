@@ -54,6 +54,10 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
     :param alpha_prime_weight: initial weight ``w`` of ``alpha' = alpha * w * schedule(p)`` (Table IV), ``>= 0``
     :param alpha_prime_schedule: ``"linear"`` (the paper's ``1 - t/T``), ``"constant"`` or a callable
         ``progress_remaining -> multiplier``
+    :param alpha_prime_horizon: the paper's ``T`` in ``1 - t/T``, in environment steps: the schedule's progress is
+        ``max(0, 1 - num_timesteps / alpha_prime_horizon)`` whatever ``learn``'s budget and across several ``learn``
+        calls (``reset_num_timesteps=False``). ``None`` (default): the progress of the current ``learn`` call, SB3's
+        ``progress_remaining``. The paper's runs: ``1_000_000``. Must be None or an int >= 1.
     :param ratio_clip: ``(lo, hi)`` bounds of the importance ratio, ``0 < lo <= 1 <= hi``
     :param n_ratio_samples: number ``K >= 1`` of actions per state in the ratio's ``log Z(s)`` estimate
     :param forward_kl_gradient: ``"score"`` (the paper's Eq. 16, default) or ``"pathwise"`` (ablation)
@@ -96,6 +100,7 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
         beta: float = 0.7,
         alpha_prime_weight: float = 1.0,
         alpha_prime_schedule: str | Schedule = "linear",
+        alpha_prime_horizon: int | None = None,
         ratio_clip: tuple[float, float] = (0.8, 1.2),
         n_ratio_samples: int = 2,
         forward_kl_gradient: str = "score",
