@@ -18,7 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sb3_meso.experiments import report
+from sb3_meso.experiments.claims import CLAIMS, claim_rows, comparisons
+from sb3_meso.experiments.runs import did_not_train, load_runs
 
 
 def claim_verdicts(
@@ -30,8 +31,8 @@ def claim_verdicts(
     :return: ``{(task, claim): (steps, verdict, numbers)}`` (task: an env id, or ``"across tasks"``), and what the
         folder left out, one line each
     """
-    runs, failed, left_out = report.load_runs(folder)
-    runs = [run for run in runs if run["env_id"] in envs and not report.did_not_train(run)]
+    runs, failed, left_out = load_runs(folder)
+    runs = [run for run in runs if run["env_id"] in envs and not did_not_train(run)]
     missing = [
         f"{env}/{name}"
         for env in envs
@@ -40,7 +41,7 @@ def claim_verdicts(
     ]
     if missing:
         raise SystemExit(f"{folder}: no finished runs of {', '.join(missing)}")
-    rows, totals = report.claim_rows(runs, algo, baseline, report._comparisons(runs))
+    rows, totals = claim_rows(runs, algo, baseline, comparisons(runs))
     verdicts = {}
     for row in rows:
         env, _, steps = row.task.partition(" (")
@@ -58,7 +59,7 @@ def side_by_side(folders: dict[str, Path], algo: str, baseline: str, envs: Seque
     header = "| task | claim | " + " | ".join(f"{label}: verdict | {label}: numbers" for label in folders) + " |"
     lines = [header, "|" + " --- |" * (2 + 2 * len(folders))]
     for task in [*envs, "across tasks"]:
-        for claim in report.CLAIMS:
+        for claim in CLAIMS:
             cells = []
             for label in folders:
                 steps, verdict, numbers = results[label][0].get((task, claim.text), ("", "n/a", "not measured"))

@@ -15,6 +15,13 @@ import pytest
 from conftest import write_run_folder
 
 from sb3_meso.experiments import aggregate, report
+from sb3_meso.experiments import claims as claims_module
+from sb3_meso.experiments import figures as figures_module
+from sb3_meso.experiments.claims import claim_rows, comparisons
+from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR, band_note, policy_families
+from sb3_meso.experiments.runs import load_runs
+from sb3_meso.experiments.statistics import bootstrap_ci, overlap_p_value
+from sb3_meso.experiments.tables import steps_text
 
 RETURN_CLAIM = "return at least the baseline's (Fig. 4)"
 
@@ -124,7 +131,7 @@ def test_aggregates_of_a_made_up_grid_by_hand(tmp_path, few_reps):
     # control cost is measured on neither task: no aggregate verdict
     assert "| across 2 tasks | control cost lower (Table II: `reward_ctrl` closer to 0) | **n/a** |" in claims
     for name in ("profiles", "sample_efficiency"):
-        assert (tmp_path / report.FIGURES_DIR / report.FIGURE_FILES[name]).stat().st_size > 5_000
+        assert (tmp_path / FIGURES_DIR / FIGURE_FILES[name]).stat().st_size > 5_000
 
 
 # --- the verdict rule at its edges -----------------------------------------------------------------------
@@ -191,11 +198,11 @@ def test_the_overlap_p_value_is_the_plain_verdicts_test():
     rng = np.random.default_rng(0)
     for _ in range(20):
         a, b = rng.normal(0.0, 1.0, size=5), rng.normal(rng.uniform(0, 3), 1.0, size=5)
-        (low_a, high_a), (low_b, high_b) = report.bootstrap_ci(a), report.bootstrap_ci(b)
+        (low_a, high_a), (low_b, high_b) = bootstrap_ci(a), bootstrap_ci(b)
         separated = low_a > high_b or low_b > high_a
-        assert (report.overlap_p_value(a, b) <= 0.05) == separated
-    assert report.overlap_p_value([1.0, 1.1, 1.2, 1.3, 1.4], [5.0, 5.1, 5.2, 5.3, 5.4]) == 0.0
-    assert report.overlap_p_value([1.0, 2.0, 3.0, 4.0, 5.0], [1.0, 2.0, 3.0, 4.0, 5.0]) == 1.0
+        assert (overlap_p_value(a, b) <= 0.05) == separated
+    assert overlap_p_value([1.0, 1.1, 1.2, 1.3, 1.4], [5.0, 5.1, 5.2, 5.3, 5.4]) == 0.0
+    assert overlap_p_value([1.0, 2.0, 3.0, 4.0, 5.0], [1.0, 2.0, 3.0, 4.0, 5.0]) == 1.0
 
 
 def test_the_claims_section_counts_its_cells_and_corrects_them(tmp_path, few_reps):
@@ -228,14 +235,14 @@ def test_below_5_seeds_tables_and_figures_show_ranges(tmp_path, monkeypatch, few
         _write_run(tmp_path, "T", "meso", seed, [0.0, 5.0, 10.0 + 10.0 * seed])
         _write_run(tmp_path, "T", "sac", seed, [0.0, 5.0, 30.0 + seed])
     titles = []
-    close = report.plt.close
+    save = figures_module.save_figure
 
-    def close_and_keep_titles(fig):
+    def save_and_keep_titles(fig, path):
         texts = [fig._suptitle.get_text() if fig._suptitle else "", *(ax.get_title() for ax in fig.axes)]
         titles.append(" ".join(texts).replace("\n", " "))
-        close(fig)
+        save(fig, path)
 
-    monkeypatch.setattr(report.plt, "close", close_and_keep_titles)
+    monkeypatch.setattr(figures_module, "save_figure", save_and_keep_titles)
     report.write_report(tmp_path)
     markdown = (tmp_path / report.REPORT_FILE).read_text()
     table = _section(markdown, "## T\n")
@@ -252,9 +259,9 @@ def test_below_5_seeds_tables_and_figures_show_ranges(tmp_path, monkeypatch, few
 
 
 def test_band_note():
-    assert report.band_note([5, 7]) == "band: 95% bootstrap CI over seeds"
-    assert report.band_note([2, 3]) == "band: range of the seeds (min to max; below 5 seeds, no CI)"
-    assert "or the range (min to max) for a curve of fewer than 5 seeds" in report.band_note([5, 3])
+    assert band_note([5, 7]) == "band: 95% bootstrap CI over seeds"
+    assert band_note([2, 3]) == "band: range of the seeds (min to max; below 5 seeds, no CI)"
+    assert "or the range (min to max) for a curve of fewer than 5 seeds" in band_note([5, 3])
 
 
 def test_policy_std_panels_keep_each_kind_of_policy_apart():
@@ -269,7 +276,7 @@ def test_policy_std_panels_keep_each_kind_of_policy_apart():
             ("ars", "ars"),
         ]
     ]
-    assert report.policy_families(runs) == [
+    assert policy_families(runs) == [
         ("squashed Gaussian (std before tanh)", ["meso", "sac", "meso-pathwise", "tqc"]),
         ("unsquashed Gaussian (std in action units)", ["ppo"]),
         ("ars: a policy of its own kind", ["ars"]),
@@ -305,9 +312,7 @@ def test_trained_steps_and_runs_that_did_not_train(tmp_path, few_reps):
         ["sac", 1, True],
         ["td3", 1, False],
     ]
-    assert (
-        report.steps_text([{"seed": 0, "trained_steps": 100}, {"seed": 1}], "trained_steps") == "100 (not recorded for seed 1)"
-    )
+    assert steps_text([{"seed": 0, "trained_steps": 100}, {"seed": 1}], "trained_steps") == "100 (not recorded for seed 1)"
 
 
 # --- the evidence at a glance (benchmarks/at_a_glance.py) -----------------------------------------------------
@@ -342,7 +347,7 @@ def test_at_a_glance_reads_the_return_row_across_tasks(tmp_path, few_reps):
 
 def test_verdicts_by_budget_side_by_side(tmp_path, few_reps, monkeypatch):
     # The side-by-side table shows no p-values: skip their bootstraps
-    monkeypatch.setattr(report, "overlap_p_value", lambda values_a, values_b: math.nan)
+    monkeypatch.setattr(claims_module, "overlap_p_value", lambda values_a, values_b: math.nan)
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "verdicts_by_budget.py"
     spec = importlib.util.spec_from_file_location("verdicts_by_budget", script)
     module = importlib.util.module_from_spec(spec)
@@ -363,8 +368,8 @@ def test_verdicts_by_budget_side_by_side(tmp_path, few_reps, monkeypatch):
     assert "**holds** (200 steps)" in rows[("EnvA-v0", RETURN_CLAIM)].split("|")[5]
     assert "**inconclusive** (200 steps)" in rows[("EnvB-v0", RETURN_CLAIM)].split("|")[5]
     # each cell is the report's own verdict for that folder
-    runs, _, _ = report.load_runs(long)
-    per_task, _ = report.claim_rows(runs, "meso", "sac", report._comparisons(runs))
+    runs, _, _ = load_runs(long)
+    per_task, _ = claim_rows(runs, "meso", "sac", comparisons(runs))
     (env_a_return,) = [row for row in per_task if row.task.startswith("EnvA-v0") and row.claim.text == RETURN_CLAIM]
     assert env_a_return.numbers in rows[("EnvA-v0", RETURN_CLAIM)]
     assert any(line.startswith("| across 2 tasks | " + RETURN_CLAIM) for line in lines)

@@ -175,10 +175,16 @@ NOT_TRAINING_CODE = {
     "experiments/__init__.py",
     "experiments/aggregate.py",
     "experiments/backends.py",
+    "experiments/claims.py",
     "experiments/compare.py",
+    "experiments/figures.py",
+    "experiments/files.py",
     "experiments/grid.py",
     "experiments/report.py",
+    "experiments/runs.py",
+    "experiments/statistics.py",
     "experiments/store.py",
+    "experiments/tables.py",
 }
 PACKAGE_FILES = sorted(path.relative_to(PACKAGE_DIR).as_posix() for path in PACKAGE_DIR.rglob("*.py"))
 

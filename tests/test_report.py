@@ -11,7 +11,12 @@ from conftest import ALGOS, ENV, SEEDS, tiny_grid, write_run_folder
 from scipy import stats
 
 from sb3_meso.callbacks import EVALUATIONS_FILE
+from sb3_meso.experiments import figures as figures_module
 from sb3_meso.experiments import report
+from sb3_meso.experiments.claims import claim_verdict
+from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR, heatmap_file, plot_over_training
+from sb3_meso.experiments.runs import load_runs
+from sb3_meso.experiments.statistics import bootstrap_ci, iqm
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -36,11 +41,11 @@ def _ci(values):
 
 
 def _assert_figures(output: Path, envs):
-    names = [*report.FIGURE_FILES.values(), *(report.heatmap_file(env) for env in envs)]
+    names = [*FIGURE_FILES.values(), *(heatmap_file(env) for env in envs)]
     for name in names:
-        data = (output / report.FIGURES_DIR / name).read_bytes()
+        data = (output / FIGURES_DIR / name).read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 5_000, name
-        assert f"({report.FIGURES_DIR}/{name})" in (output / report.REPORT_FILE).read_text()
+        assert f"({FIGURES_DIR}/{name})" in (output / report.REPORT_FILE).read_text()
 
 
 def test_report_on_tiny_grid(tmp_path_factory, tmp_path):
@@ -140,20 +145,20 @@ def test_report_numbers_on_hand_made_results(tmp_path):
 
 
 def test_curves_with_few_points_have_markers(tmp_path_factory, monkeypatch):
-    runs, _, _ = report.load_runs(tiny_grid(tmp_path_factory)["dir"])
-    figures = []
-    monkeypatch.setattr(report.plt, "close", figures.append)
-    report._plot_over_training(runs, "mean_return", "return", "title", tmp_path_factory.mktemp("fig") / "curves.png")
-    (figure,) = figures
+    runs, _, _ = load_runs(tiny_grid(tmp_path_factory)["dir"])
+    drawn = []
+    monkeypatch.setattr(figures_module, "save_figure", lambda fig, path: drawn.append(fig))
+    plot_over_training(runs, "mean_return", "return", "title", tmp_path_factory.mktemp("fig") / "curves.png")
+    (figure,) = drawn
     lines = figure.axes[0].get_lines()
     assert lines and all(line.get_marker() == "o" for line in lines)
 
 
 def test_bootstrap_and_iqm_edge_cases():
-    assert report.bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)
-    assert all(math.isnan(v) for v in report.bootstrap_ci([1.0]))
-    assert report.iqm([5.0, 1.0, 100.0, 3.0, 2.0]) == pytest.approx(10.0 / 3.0)  # middle three: 2, 3, 5
-    assert math.isnan(report.iqm([1.0, 2.0, 3.0, 4.0]))
+    assert bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)
+    assert all(math.isnan(v) for v in bootstrap_ci([1.0]))
+    assert iqm([5.0, 1.0, 100.0, 3.0, 2.0]) == pytest.approx(10.0 / 3.0)  # middle three: 2, 3, 5
+    assert math.isnan(iqm([1.0, 2.0, 3.0, 4.0]))
 
 
 def test_claims_table_verdicts(tmp_path, monkeypatch):
@@ -198,9 +203,9 @@ def test_claims_table_verdicts(tmp_path, monkeypatch):
 
 def test_claim_verdict_directions():
     low, high = [1.0, 1.1, 1.2, 1.05, 1.15], [2.0, 2.1, 2.2, 2.05, 2.15]
-    assert report.claim_verdict(high, low, higher=True)[0] == "holds"
-    assert report.claim_verdict(low, high, higher=True)[0] == "contradicted"
-    assert report.claim_verdict(low, high, higher=False)[0] == "holds"
-    assert report.claim_verdict(low, low, higher=True)[0] == "inconclusive"
-    assert report.claim_verdict(low[:4], high, higher=True)[0] == "too few seeds for a verdict"
-    assert report.claim_verdict([math.nan] * 5, high, higher=True)[0] == "n/a"
+    assert claim_verdict(high, low, higher=True)[0] == "holds"
+    assert claim_verdict(low, high, higher=True)[0] == "contradicted"
+    assert claim_verdict(low, high, higher=False)[0] == "holds"
+    assert claim_verdict(low, low, higher=True)[0] == "inconclusive"
+    assert claim_verdict(low[:4], high, higher=True)[0] == "too few seeds for a verdict"
+    assert claim_verdict([math.nan] * 5, high, higher=True)[0] == "n/a"

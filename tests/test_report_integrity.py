@@ -19,6 +19,7 @@ from conftest import ENV, tiny_grid
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 from sb3_meso.experiments import report
+from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR
 from sb3_meso.experiments.store import RUN_FILE, ResultsStore
 
 MESO = Path(ENV) / "meso"
@@ -168,15 +169,15 @@ def test_a_crafted_env_id_writes_nothing_outside(results, tmp_path, folder):
     outside = tmp_path / "outside"
     outside.mkdir()
     # The folder a heatmap named "fig5_action_diffs_/../../../outside/PWNED.png" needs to climb out
-    (results / report.FIGURES_DIR / "fig5_action_diffs_").mkdir(parents=True)
+    (results / FIGURES_DIR / "fig5_action_diffs_").mkdir(parents=True)
     run = results / folder / "meso" / "seed_0"
     if not run.exists():
         shutil.copytree(results / MESO / "seed_0", run)
     _edit(run, _set("env_id", value="/../../../outside/PWNED"))
     report.main([str(results)])
     assert list(outside.iterdir()) == []
-    written = [path for path in (results / report.FIGURES_DIR).rglob("*") if path.is_file()]
-    assert written and all(path.parent == results / report.FIGURES_DIR for path in written)
+    written = [path for path in (results / FIGURES_DIR).rglob("*") if path.is_file()]
+    assert written and all(path.parent == results / FIGURES_DIR for path in written)
 
 
 def test_links_in_the_output_are_replaced_not_followed(results, tmp_path):
@@ -187,15 +188,15 @@ def test_links_in_the_output_are_replaced_not_followed(results, tmp_path):
     victim_figures = tmp_path / "victim_figures"
     victim_figures.mkdir()
     (victim_figures / "keep.txt").write_text("precious")
-    (results / report.FIGURES_DIR).symlink_to(victim_figures, target_is_directory=True)
+    (results / FIGURES_DIR).symlink_to(victim_figures, target_is_directory=True)
 
     report.main([str(results)])
     assert all(victim.read_text() == "precious" for victim in victims.values())
     assert [path.name for path in victim_figures.iterdir()] == ["keep.txt"]
-    for path in [*(results / name for name in victims), results / report.FIGURES_DIR]:
+    for path in [*(results / name for name in victims), results / FIGURES_DIR]:
         assert not path.is_symlink()
     assert "## Pendulum-v1" in (results / report.REPORT_FILE).read_text()
-    assert (results / report.FIGURES_DIR / report.FIGURE_FILES["curves"]).is_file()
+    assert (results / FIGURES_DIR / FIGURE_FILES["curves"]).is_file()
     assert not [path for path in results.iterdir() if path.name.endswith(".tmp")], "a temporary file was left"
 
 
@@ -283,7 +284,7 @@ def _cut(path: Path, keep: Callable[[str], str]) -> None:
         # the last evaluation deleted: without a budget nothing shows that the run stopped early
         (False, lambda line: "", "no n_timesteps (the budget)"),
         (True, lambda line: line[:-6], "the last row is cut (no line end)"),
-        (True, lambda line: ",".join(line.split(",")[:5]) + "\r\n", "row 3 has 5 fields, the header 10"),
+        (True, lambda line: ",".join(line.split(",")[:5]) + "\r\n", "row 3 has 5 fields, the header 13"),
     ],
     ids=["no budget, last row gone", "last row cut mid-field", "last row missing fields"],
 )

@@ -7,6 +7,8 @@ import pytest
 from conftest import write_run_folder
 
 from sb3_meso.experiments import report
+from sb3_meso.experiments.claims import seed_measures, steps_to_threshold
+from sb3_meso.experiments.runs import load_runs, stage_text
 
 ENV = "Hopper-v5"
 BUDGET = 1000
@@ -93,22 +95,22 @@ def test_a_finished_run_is_read_at_an_earlier_stage(tmp_path):
     returns = [0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100]  # evaluations at 0..1000: the whole budget
     for seed in range(5):
         write_paused_run(root, "meso", seed, returns, status="ok")
-    runs, _, left_out = report.load_runs(root, at=300)
+    runs, _, left_out = load_runs(root, at=300)
     assert not left_out and {r["stage"] for r in runs} == {300}
     assert [r["evaluations"]["mean_return"].iloc[-1] for r in runs] == [30] * 5
     # Its action differences are of step 1000, after the stage: not shown as the stage's
     assert all(r["action_diffs"] is None for r in runs)
-    runs, _, _ = report.load_runs(root)
-    assert report.stage_text(runs) == "" and all(r["action_diffs"] is not None for r in runs)
+    runs, _, _ = load_runs(root)
+    assert stage_text(runs) == "" and all(r["action_diffs"] is not None for r in runs)
 
 
 def test_steps_to_a_threshold_by_hand():
     run = {"eval_freq": 100, "evaluations": pd.DataFrame({"timesteps": [0, 100, 200, 300], "mean_return": [1, 5, 3, 7]})}
-    assert report.steps_to_threshold(run, 5.0) == (100.0, False)
-    assert report.steps_to_threshold(run, 6.0) == (300.0, False)
+    assert steps_to_threshold(run, 5.0) == (100.0, False)
+    assert steps_to_threshold(run, 6.0) == (300.0, False)
     # Never reached by step 300: censored at the next evaluation, 400
-    assert report.steps_to_threshold(run, 8.0) == (400.0, True)
-    measures = report.seed_measures(
+    assert steps_to_threshold(run, 8.0) == (400.0, True)
+    measures = seed_measures(
         run
         | {
             "evaluations": run["evaluations"].assign(
@@ -137,8 +139,8 @@ def test_a_threshold_claim_with_censored_runs(staged_grid, tmp_path):
 
 def test_a_censored_run_ranks_after_one_that_reached_the_threshold_at_its_last_evaluation():
     frame = pd.DataFrame({"timesteps": [0, 100, 200], "mean_return": [0, 1, 9]})
-    reached_last = report.steps_to_threshold({"eval_freq": 100, "evaluations": frame}, 9.0)
-    never = report.steps_to_threshold({"eval_freq": 100, "evaluations": frame}, 10.0)
+    reached_last = steps_to_threshold({"eval_freq": 100, "evaluations": frame}, 9.0)
+    never = steps_to_threshold({"eval_freq": 100, "evaluations": frame}, 10.0)
     assert reached_last == (200.0, False) and never == (300.0, True) and never[0] > reached_last[0]
 
 
@@ -164,7 +166,7 @@ def test_a_threshold_on_a_task_without_runs_is_refused(staged_grid, tmp_path):
 
 def test_steps_to_threshold_is_nan_free():
     frame = pd.DataFrame({"timesteps": [0], "mean_return": [0.0]})
-    step, censored = report.steps_to_threshold({"evaluations": frame}, 1.0)
+    step, censored = steps_to_threshold({"evaluations": frame}, 1.0)
     assert censored and not math.isnan(step)
 
 

@@ -1,0 +1,182 @@
+"""
+The runs a report reads: every verified finished or paused run of a results folder
+(:class:`~sb3_meso.experiments.store.ResultsStore`), pooled into cells of one configuration, each read at its stage
+of its schedule.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
+from sb3_meso.experiments.store import ResultsStore, StoredRun
+
+# The columns of evaluations.csv the tables and figures read
+REPORTED_COLUMNS = ("timesteps", "mean_return", "action_smoothness", "ctrl_reward", "policy_std", "q_min_mean")
+
+
+def load_runs(
+    results_dir: str | os.PathLike,
+    at: int | None = None,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[tuple[Path, list[str]]]]:
+    """
+    Read every run of a results folder through :class:`~sb3_meso.experiments.store.ResultsStore`, which checks
+    each run's place in the layout and each finished or paused run's files against its integrity record and the
+    step it reached; keep the cells whose runs share one configuration (:func:`_pool_cells`); and read each run at
+    its stage (:func:`_at_stage`).
+
+    :param results_dir: the folder ``sb3-meso compare`` wrote
+    :param at: the step to read every run at (its evaluations up to it); default: per cell, the largest step that
+        every run of the cell reached (a finished run reached its budget, a paused run the step it paused at)
+    :return: the usable finished and paused runs (their ``run.json`` plus ``evaluations`` as a DataFrame up to the
+        stage, ``action_diffs`` when present and of that stage, ``stage``, ``reached`` and ``path``), the failed runs
+        (their ``run.json`` and ``path``), and what was left out (its folder and why): runs incomplete or damaged,
+        cells whose runs have different settings, and runs that stopped before ``at``
+    """
+    finished, failed, incomplete = [], [], []
+    for stored in ResultsStore(results_dir).runs():
+        if stored.problems or stored.info is None:
+            incomplete.append((stored.path, stored.problems))
+            continue
+        if not (stored.ok or stored.paused):
+            failed.append({**stored.info, "path": stored.path})
+            continue
+        # A variant (e.g. meso-pathwise) goes by its own name; "zoo_algo" keeps the algorithm it runs
+        info = {**stored.info, "path": stored.path, "zoo_algo": stored.info["algo"], "reached": stored.reached}
+        info["algo"] = stored.info.get("variant") or stored.info["algo"]
+        try:
+            info["evaluations"] = _read_numbers(stored.path / EVALUATIONS_FILE, REPORTED_COLUMNS)
+            diffs_file = stored.path / ACTION_DIFFS_FILE
+            diffs = _read_numbers(diffs_file, ("timesteps",)) if diffs_file.is_file() else None
+            # A header without rows records no episode: the heatmap says so, as for a run without the file
+            info["action_diffs"] = diffs if diffs is not None and len(diffs) else None
+        except (OSError, ValueError, pd.errors.ParserError) as error:
+            incomplete.append((stored.path, [f"cannot be read: {type(error).__name__}: {error}"]))
+            continue
+        if stored.ok:
+            # A run that trained past its budget (a rollout longer than the rest) is read whole
+            info["reached"] = max(info["reached"], int(info["evaluations"]["timesteps"].max()))
+        finished.append((info, stored))
+    pooled, mixed = _pool_cells(finished)
+    staged, short = _at_stage(pooled, at)
+    return staged, failed, incomplete + mixed + short
+
+
+def _at_stage(runs: Sequence[dict[str, Any]], at: int | None) -> tuple[list[dict[str, Any]], list[tuple[Path, list[str]]]]:
+    """
+    The runs read at their stage: ``at``, or by default each cell's largest step that all of its runs reached;
+    each run's evaluations after it dropped, and its action differences kept only if they are of an evaluation
+    at or before it (the file holds the latest evaluation's only). A run that reached less than ``at`` is left out.
+
+    :return: the runs at their stage (``stage`` set), and those left out (folder, why)
+    """
+    cell_stage: dict[tuple[str, str], int] = {}
+    for run in runs:
+        cell = (run["env_id"], run["algo"])
+        cell_stage[cell] = min(cell_stage.get(cell, run["reached"]), run["reached"])
+    staged, short = [], []
+    for run in runs:
+        stage = at if at is not None else cell_stage[(run["env_id"], run["algo"])]
+        if run["reached"] < stage:
+            state = "paused" if run.get("status") == "paused" else "finished"
+            short.append((run["path"], [f"{state} at step {run['reached']}, before the stage {stage} (--at)"]))
+            continue
+        evaluations = run["evaluations"]
+        diffs = run["action_diffs"]
+        staged.append(
+            {
+                **run,
+                "stage": stage,
+                "evaluations": evaluations[evaluations["timesteps"] <= stage].reset_index(drop=True),
+                "action_diffs": diffs if diffs is not None and diffs["timesteps"].max() <= stage else None,
+            }
+        )
+    return staged, short
+
+
+def stage_text(runs: Sequence[dict[str, Any]]) -> str:
+    """
+    Where the runs are read in their schedules: ``at 200000 of 1000000 steps (20% of each run's schedule)``, or, when
+    cells differ, each stage and budget; empty when every run is read at its whole budget.
+    """
+    stages = sorted({(int(r["stage"]), int(r["n_timesteps"])) for r in runs})
+    if all(stage >= budget for stage, budget in stages):
+        return ""
+    if len(stages) == 1:
+        ((stage, budget),) = stages
+        return f"at {stage} of {budget} steps ({stage / budget:.0%} of each run's schedule)"
+    return "at " + ", ".join(f"{stage} of {budget}" for stage, budget in stages) + " steps of the runs' schedules"
+
+
+def _read_numbers(path: Path, columns: Sequence[str]) -> pd.DataFrame:
+    """
+    A CSV file of a run, with ``columns`` checked to be there and to hold numbers.
+
+    :raises ValueError: naming the file and the columns that are not
+    """
+    table = pd.read_csv(path)
+    bad = [name for name in columns if name not in table or not pd.api.types.is_numeric_dtype(table[name])]
+    if bad:
+        raise ValueError(f"{path.name}: column(s) {', '.join(bad)} missing or not numbers")
+    return table
+
+
+def _pool_cells(
+    runs: Sequence[tuple[dict[str, Any], StoredRun]],
+) -> tuple[list[dict[str, Any]], list[tuple[Path, list[str]]]]:
+    """
+    The runs whose cell (environment and algorithm or variant) holds one configuration, and the cells that mix
+    several: the runs of such a cell are not averaged into one row (nothing says which configuration is the cell's),
+    but left out, listed with each setting that differs and which seeds have which value.
+
+    :param runs: the usable finished runs (as :func:`load_runs` returns them) with their stored run
+    :return: the runs of one-configuration cells, in the given order, and the mixed cells (folder, why)
+    """
+    cells: dict[tuple[str, str], list[tuple[dict[str, Any], dict[str, str]]]] = defaultdict(list)
+    for info, stored in runs:
+        cells[(info["env_id"], info["algo"])].append((info, stored.settings))
+    mixed, refused = [], set()
+    for cell, group in cells.items():
+        keys = sorted(set().union(*(settings for _, settings in group)))
+        differing = [key for key in keys if len({settings.get(key) for _, settings in group}) > 1]
+        if not differing:
+            continue
+        refused.add(cell)
+        details = []
+        for key in differing:
+            seeds: dict[str | None, list[str]] = defaultdict(list)
+            for info, settings in sorted(group, key=lambda run: run[0]["seed"]):
+                seeds[settings.get(key)].append(str(info["seed"]))
+            values = [
+                f"{(value or '(not recorded)')[:60]} (seed{'s' * (len(s) > 1)} {' '.join(s)})" for value, s in seeds.items()
+            ]
+            details.append(f"{key}: {', '.join(values)}")
+        reason = f"{len(group)} runs with different settings, not pooled into one row: {'; '.join(details)}"
+        mixed.append((group[0][0]["path"].parent, [reason]))
+    return [info for info, _ in runs if (info["env_id"], info["algo"]) not in refused], mixed
+
+
+def is_count(value: Any) -> bool:
+    """Whether a ``run.json`` value is a count (a whole number >= 0; not a bool, which JSON keeps apart)."""
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and value >= 0
+        and value == int(value)
+    )
+
+
+def did_not_train(run: dict[str, Any]) -> bool:
+    """
+    Whether ``run`` recorded that it took no gradient step (``gradient_steps`` 0 in its ``run.json``): its last
+    evaluation is an untrained policy's, not a result of training. Runs that do not record it are not judged so.
+    """
+    return is_count(run.get("gradient_steps")) and run["gradient_steps"] == 0
