@@ -149,22 +149,12 @@ def test_no_reward_ctrl_gives_nan(tmp_path):
     assert pd.read_csv(tmp_path / EVALUATIONS_FILE)["ctrl_reward"].isna().all()
 
 
-def test_callback_does_not_change_training():
-    """Replay samples for the metrics leave NumPy's RNG alone: training with the callback = training without it."""
-
-    def train(with_callback):
-        model = SAC("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, seed=3, device="cpu")
-        eval_env = gym.make("Pendulum-v1", max_episode_steps=20)
-        callback = PaperMetricsCallback(eval_env, eval_freq=15, n_eval_episodes=1) if with_callback else None
-        model.learn(40, callback=callback)
-        return th.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
-
-    assert th.equal(train(True), train(False))
-
-
 @pytest.mark.parametrize("algo", [SAC, MeSO])
-def test_the_entropy_terms_drawn_for_the_metrics_leave_training_alone(algo):
-    """The log-probabilities' action draws give torch's generators back: the run is the run without the callback."""
+def test_callback_does_not_change_training(algo):
+    """
+    Replay samples for the metrics leave NumPy's RNG alone, and the log-probabilities' action draws give torch's
+    generators back: training with the callback = training without it.
+    """
 
     def train(with_callback):
         model = algo("MlpPolicy", "Pendulum-v1", learning_starts=20, batch_size=16, seed=3, device="cpu")
