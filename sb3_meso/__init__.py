@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 from sb3_meso.version import __version__
 
 if TYPE_CHECKING:
-    from sb3_meso.common.mixin import TrainingDivergedError
+    from sb3_meso.common.diagnostics import TrainingDivergedError
     from sb3_meso.meso import MeSO
     from sb3_meso.meso_crossq import MeSOCrossQ
     from sb3_meso.meso_tqc import MeSOTQC
@@ -23,7 +23,7 @@ _LAZY = {
     "MeSO": "sb3_meso.meso",
     "MeSOCrossQ": "sb3_meso.meso_crossq",
     "MeSOTQC": "sb3_meso.meso_tqc",
-    "TrainingDivergedError": "sb3_meso.common.mixin",
+    "TrainingDivergedError": "sb3_meso.common.diagnostics",
 }
 
 __all__ = ["MeSO", "MeSOCrossQ", "MeSOTQC", "TrainingDivergedError", "__version__"]

@@ -55,24 +55,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, sync_envs_normalization
 
 from sb3_meso.common.objective import min_over_critics
-
-EVALUATION_FIELDS = (
-    "timesteps",
-    "wall_time_s",
-    "n_episodes",
-    "mean_return",
-    "std_return",
-    "mean_ep_length",
-    "action_smoothness",
-    "ctrl_reward",
-    "policy_std",
-    "q_min_mean",
-    "alpha",
-    "alpha_prime",
-    "log_prob_mean",
-)
-EVALUATIONS_FILE = "evaluations.csv"
-ACTION_DIFFS_FILE = "action_diffs.csv"
+from sb3_meso.evaluation_files import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
 
 
 def action_differences(actions: np.ndarray) -> np.ndarray:

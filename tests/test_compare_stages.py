@@ -10,7 +10,8 @@ from sb3_meso import MeSO
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 from sb3_meso.checkpoint import checkpoint_dirs
 from sb3_meso.experiments import compare
-from sb3_meso.experiments.runner import STAGES_FILE, RunSpec, expected_info
+from sb3_meso.experiments.runner import STAGES_FILE, expected_info
+from sb3_meso.experiments.spec import RunSpec
 from sb3_meso.experiments.store import CHECKPOINTS_DIR, RUN_FILE, ResultsStore
 
 TASKS = {

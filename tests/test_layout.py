@@ -171,6 +171,7 @@ NOT_TRAINING_CODE = {
     "__init__.py",
     "cli.py",
     "enjoy.py",
+    "evaluation_files.py",
     "version.py",
     "experiments/__init__.py",
     "experiments/aggregate.py",

@@ -19,7 +19,6 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, TypeVar
 
-import numpy as np
 import torch as th
 from stable_baselines3.common.distributions import TanhBijector
 from stable_baselines3.common.logger import Logger
@@ -27,6 +26,7 @@ from stable_baselines3.common.type_aliases import GymEnv, PyTorchObs, ReplayBuff
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_meso.common import compilation, parameters, persistence
+from sb3_meso.common.diagnostics import divergence_error
 from sb3_meso.common.objective import (
     actor_loss,
     forward_kl_log_prob,
@@ -39,17 +39,6 @@ SelfMeSOAlgorithm = TypeVar("SelfMeSOAlgorithm", bound="MeSOMixin")
 
 # The statistics a gradient step logs, as tensors until the end of ``train``
 Stats = defaultdict[str, list[th.Tensor]]
-
-
-class TrainingDivergedError(FloatingPointError):
-    """A gradient step gave a non-finite loss or temperature: training stops, since every later step would too."""
-
-
-def _non_finite_counts(values: Any) -> int:
-    """How many entries of a replay-buffer array (or of each array of a Dict buffer) are NaN or infinite."""
-    if isinstance(values, dict):
-        return sum(_non_finite_counts(array) for array in values.values())
-    return int(np.size(values) - np.count_nonzero(np.isfinite(values)))
 
 
 class PolicyNoise(NamedTuple):
@@ -500,39 +489,7 @@ class MeSOMixin:
         # The losses and the temperature are on the host already: checking them costs no extra copy. A non-finite
         # gradient or parameter shows in the next step's losses, so training stops at most one step after it.
         if not all(map(math.isfinite, means.values())):
-            raise self._divergence_error([key for key, mean in means.items() if not math.isfinite(mean)])
+            raise divergence_error(self, [key for key, mean in means.items() if not math.isfinite(mean)])
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, mean in means.items():
             self.logger.record(f"train/{key}", mean)
-
-    def _divergence_error(self, non_finite_keys: list[str]) -> TrainingDivergedError:
-        """The error that stops training, with what went non-finite, when, and the likely cause."""
-        buffer = self.replay_buffer
-        filled = buffer.buffer_size if buffer.full else buffer.pos
-        bad_rewards = _non_finite_counts(buffer.rewards[:filled])
-        bad_observations = _non_finite_counts(
-            {key: array[:filled] for key, array in buffer.observations.items()}
-            if isinstance(buffer.observations, dict)
-            else buffer.observations[:filled]
-        )
-        if bad_rewards or bad_observations:
-            cause = (
-                f"the replay buffer holds {bad_rewards} non-finite reward(s) and {bad_observations} non-finite "
-                "observation value(s): the environment returned NaN or inf; fix or wrap it"
-            )
-        else:
-            cause = (
-                "the replay buffer's rewards and observations are all finite, so the networks diverged: "
-                "try a lower learning rate or scaled rewards"
-            )
-        networks = {"actor": self.actor, "critic": self.critic}
-        non_finite_networks = [
-            name for name, net in networks.items() if not all(th.isfinite(param).all() for param in net.parameters())
-        ]
-        if non_finite_networks:
-            cause += f"; non-finite parameters in: {', '.join(non_finite_networks)}"
-        return TrainingDivergedError(
-            f"{type(self).__name__}: training stopped at gradient step {self._n_updates} (environment step "
-            f"{self.num_timesteps}): {', '.join(f'train/{key}' for key in non_finite_keys)} not finite. Likely cause: "
-            f"{cause}."
-        )

@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import importlib.util
 import math
-import sys
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -47,23 +45,8 @@ def rliable_modules() -> tuple[ModuleType, ModuleType, ModuleType]:
     """
     rliable's ``library``, ``metrics`` and ``plot_utils``, imported on first use (they bring arch, seaborn and absl,
     which nothing else of ``sb3-meso`` needs).
-
-    arch below 8 (the newest that rliable 1.2.0 accepts) imports its time-series models in ``arch/__init__``, and they
-    use pandas' private ``deprecate_kwarg`` with the signature it had before pandas 3; rliable uses only
-    ``arch.bootstrap``, which does not. When that import fails so, the arch package is registered without its
-    ``__init__`` (``arch.bootstrap`` and what it imports load as usual).
     """
-    try:
-        from rliable import library
-    except TypeError as error:
-        if "deprecate_kwarg" not in str(error):
-            raise
-        spec = importlib.util.find_spec("arch")
-        if spec is None:
-            raise
-        sys.modules["arch"] = importlib.util.module_from_spec(spec)
-        from rliable import library
-    from rliable import metrics, plot_utils
+    from rliable import library, metrics, plot_utils
 
     return library, metrics, plot_utils
 

@@ -35,14 +35,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from sb3_meso.experiments.grid import GridError, duplicate_runs, estimated_cost
 from sb3_meso.experiments.runner import (
     COMMITTED,
-    RunSpec,
     base_info,
     expected_info,
     remove_stale_run_folders,
     run_in_process,
     run_remote,
 )
-from sb3_meso.experiments.store import LOG_FILE, ResultsStore, StoredRun
+from sb3_meso.experiments.spec import RunSpec
+from sb3_meso.experiments.store import LOG_FILE, ResultsStore, StoredRun, differing_settings
 
 # The runs' checkpoints on a LocalCluster, in the results folder (its workers share this machine's file system)
 DASK_CHECKPOINTS_DIR = ".dask-checkpoints"
@@ -290,7 +290,7 @@ def _differences(recorded: dict[str, str], asked: dict[str, str], have: str, ask
     :param ask: who asks for ``asked``, e.g. ``"this grid asks for"``
     :return: the sentence, or ``""`` when nothing differs
     """
-    keys = [key for key in sorted(set(recorded) | set(asked)) if recorded.get(key) != asked.get(key)]
+    keys = differing_settings(recorded, asked)
     plain = {key for key in keys if not key.startswith(("spec.", "hyperparams_overrides."))}
     repeats = {
         key for key in keys if key.startswith("spec.") and (key.removeprefix("spec.") in plain or key == "spec.hyperparams")

@@ -20,7 +20,7 @@ from typing import Any
 
 import yaml
 
-from sb3_meso.experiments.runner import RunSpec, zoo_hyperparams
+from sb3_meso.experiments.spec import RunSpec, zoo_hyperparams
 
 DEFAULT_ALGOS = ("meso", "sac", "td3", "ppo")
 DEFAULT_ENVS = ("Pendulum-v1",)
@@ -369,7 +369,7 @@ def unrunnable_here(
 def cell_hyperparams(specs: Sequence[RunSpec]) -> dict[tuple[str, str], tuple[RunSpec, dict[str, Any]]]:
     """
     The hyperparameters each cell (algorithm or variant x env) of a grid will train with, read from the zoo before
-    any run starts (:func:`~sb3_meso.experiments.runner.zoo_hyperparams`; the seeds of a cell share them).
+    any run starts (:func:`~sb3_meso.experiments.spec.zoo_hyperparams`; the seeds of a cell share them).
 
     :param specs: the grid's runs
     :return: ``{(label, env_id): (a run of the cell, its hyperparameters)}``, without the cells whose hyperparameters

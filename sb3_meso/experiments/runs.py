@@ -15,8 +15,8 @@ from typing import Any
 
 import pandas as pd
 
-from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
-from sb3_meso.experiments.store import ResultsStore, StoredRun
+from sb3_meso.evaluation_files import ACTION_DIFFS_FILE, EVALUATIONS_FILE
+from sb3_meso.experiments.store import ResultsStore, StoredRun, differing_settings
 
 # The columns of evaluations.csv the tables and figures read
 REPORTED_COLUMNS = ("timesteps", "mean_return", "action_smoothness", "ctrl_reward", "policy_std", "q_min_mean")
@@ -144,8 +144,7 @@ def _pool_cells(
         cells[(info["env_id"], info["algo"])].append((info, stored.settings))
     mixed, refused = [], set()
     for cell, group in cells.items():
-        keys = sorted(set().union(*(settings for _, settings in group)))
-        differing = [key for key in keys if len({settings.get(key) for _, settings in group}) > 1]
+        differing = differing_settings(*(settings for _, settings in group))
         if not differing:
             continue
         refused.add(cell)

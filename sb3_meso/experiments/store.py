@@ -39,7 +39,7 @@ from typing import Any
 
 from filelock import FileLock, Timeout
 
-from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
+from sb3_meso.evaluation_files import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 
 RUN_FILE = "run.json"
 PARTIAL_SUFFIX = ".partial"
@@ -164,6 +164,17 @@ class StoredRun:
         algorithm) are one experiment only when these are equal.
         """
         return _flat_settings({**SETTING_DEFAULTS, **(self.info or {})}, "")
+
+
+def differing_settings(*settings: dict[str, str]) -> list[str]:
+    """
+    The rule that a cell holds one configuration, in one place: the keys whose values are not the same in all of
+    ``settings`` (:attr:`StoredRun.settings` of runs, or of runs asked for); a key that some lack differs.
+
+    :return: the keys, sorted (empty when the settings are one configuration)
+    """
+    keys = sorted(set().union(*settings))
+    return [key for key in keys if len({one.get(key) for one in settings}) > 1]
 
 
 def _file_record(path: Path) -> dict[str, Any]:
