@@ -1,5 +1,6 @@
 """``sb3-meso report --at`` and ``--threshold``: runs read at a stage of their schedule, against hand-computed values."""
 
+import json
 import math
 
 import pandas as pd
@@ -9,6 +10,7 @@ from conftest import write_run_folder
 from sb3_meso.experiments import report
 from sb3_meso.experiments.claims import seed_measures, steps_to_threshold
 from sb3_meso.experiments.runs import load_runs, stage_text
+from sb3_meso.experiments.store import RUN_FILE
 
 ENV = "Hopper-v5"
 BUDGET = 1000
@@ -181,3 +183,20 @@ def test_at_a_glance_says_a_stage_is_of_a_longer_schedule(staged_grid, tmp_path)
     spec.loader.exec_module(at_a_glance)
     report.main([str(staged_grid), "--output-dir", str(tmp_path), "--at", "400"])
     assert at_a_glance.budget(tmp_path / report.SUMMARY_FILE) == ("0.04% (0.4k steps) of a 1k-step schedule", 1)
+
+
+def test_a_staged_run_s_wall_time_is_the_sum_of_its_stages_and_the_machines_are_named(tmp_path):
+    root = tmp_path / "results"
+    for seed in range(2):
+        run = write_paused_run(root, "meso", seed, [0, 10, 20])
+        info = json.loads((run / RUN_FILE).read_text())
+        info["stages"] = [
+            {"from_step": 0, "reached": 100, "wall_time_s": 30.0 + seed, "cpu": "AMD EPYC"},
+            {"from_step": 100, "reached": 200, "wall_time_s": 50.0, "cpu": "Intel Xeon"},
+        ]
+        (run / RUN_FILE).write_text(json.dumps(info))
+    report.main([str(root), "--output-dir", str(tmp_path), "--claims", "meso:sac"])
+    markdown = (tmp_path / report.REPORT_FILE).read_text()
+    # (30 + 50 + 31 + 50) / 2 = 80.5 s a run, not run.json's 1 s of the last attempt
+    assert pd.read_csv(tmp_path / report.SUMMARY_FILE)["wall_time_s"].tolist() == [80.5]
+    assert "Machines (each run's stages, from `run.json`): AMD EPYC (2 stages); Intel Xeon (2 stages)." in markdown

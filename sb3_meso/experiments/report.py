@@ -8,9 +8,10 @@ For each environment, a table with one row per algorithm:
   ``MIN_SEEDS_FOR_CI`` seeds on (with fewer, the range of the seeds, labelled as a range), and the interquartile mean
   (``scipy.stats.trim_mean(x, 0.25)``, as rliable computes it) when there are at least ``IQM_MIN_SEEDS`` seeds;
 - *action smoothness* and *control reward* of the last evaluation, mean over seeds;
-- *wall time* of a run (``run.json``), mean over seeds, and the environment and gradient steps it trained (``run.json``'s
-  ``trained_steps`` and ``gradient_steps``; "not recorded" for runs written before they existed). A run that took no
-  gradient step is marked "did not train" and kept out of the claims, the aggregates and the figures.
+- *wall time* of a run (``run.json``: the sum of its stages where it records them), mean over seeds, and the
+  environment and gradient steps it trained (``run.json``'s ``trained_steps`` and ``gradient_steps``; "not recorded"
+  for runs written before they existed). A run that took no gradient step is marked "did not train" and kept out of
+  the claims, the aggregates and the figures.
 
 Across tasks (:mod:`sb3_meso.experiments.aggregate`, with rliable): the probability of improvement of every pair of
 algorithms, the IQM of normalised final return, performance profiles and sample-efficiency curves. The claims
@@ -54,7 +55,7 @@ from sb3_meso.experiments.figures import (
     policy_families,
 )
 from sb3_meso.experiments.files import write_file
-from sb3_meso.experiments.runs import did_not_train, load_runs, stage_text
+from sb3_meso.experiments.runs import did_not_train, load_runs, machines_text, stage_text
 from sb3_meso.experiments.statistics import BOOTSTRAP_SEED, IQM_MIN_SEEDS, MIN_SEEDS_FOR_CI, N_RESAMPLES
 from sb3_meso.experiments.tables import algo_order, markdown_table, summarize
 
@@ -290,6 +291,8 @@ def write_report(
         + f"{len(failed)} failed, {len(incomplete)} incomplete or damaged (left out).",
         "",
     ]
+    if machines := machines_text(runs):
+        lines += [f"Machines (each run's stages, from `run.json`): {machines}.", ""]
     if stage:
         lines += [
             f"**Read {stage}**: every measure below is of the evaluations up to that step, in runs whose schedules "

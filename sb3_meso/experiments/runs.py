@@ -101,6 +101,28 @@ def _at_stage(runs: Sequence[dict[str, Any]], at: int | None) -> tuple[list[dict
     return staged, short
 
 
+def run_wall_time(run: dict[str, Any]) -> float:
+    """
+    A run's wall time: the sum over its recorded stages (every attempt that reached a pause or the end, so a run
+    paused and continued, or resumed after a stop, counts each part once), else its ``run.json``'s ``wall_time_s``
+    (runs written before stages were recorded; the time of their last attempt only).
+    """
+    stages = run.get("stages")
+    if isinstance(stages, list) and stages and all(isinstance(s, dict) and "wall_time_s" in s for s in stages):
+        return float(sum(s["wall_time_s"] for s in stages))
+    return float(run["wall_time_s"])
+
+
+def machines_text(runs: Sequence[dict[str, Any]]) -> str:
+    """The CPU models the runs' recorded stages ran on, with how many stages each: ``AMD EPYC (12 stages)``."""
+    counts: dict[str, int] = defaultdict(int)
+    for run in runs:
+        for stage in run.get("stages") or []:
+            if isinstance(stage, dict) and stage.get("cpu"):
+                counts[str(stage["cpu"])] += 1
+    return "; ".join(f"{cpu} ({n} stage{'s' * (n > 1)})" for cpu, n in sorted(counts.items()))
+
+
 def stage_text(runs: Sequence[dict[str, Any]]) -> str:
     """
     Where the runs are read in their schedules: ``at 200000 of 1000000 steps (20% of each run's schedule)``, or, when

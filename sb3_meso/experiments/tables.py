@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_meso.experiments.runs import did_not_train, is_count
+from sb3_meso.experiments.runs import did_not_train, is_count, run_wall_time
 from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, bootstrap_ci, iqm, nanmean
 
 
@@ -79,7 +79,7 @@ def _row_numbers(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "iqm": iqm(returns),
         "action_smoothness": nanmean([f["action_smoothness"] for f in finals]),
         "ctrl_reward": nanmean([f["ctrl_reward"] for f in finals]),
-        "wall_time_s": float(np.mean([r["wall_time_s"] for r in group])),
+        "wall_time_s": float(np.mean([run_wall_time(r) for r in group])),
         "final_return_min": float(np.min(returns)),
         "final_return_max": float(np.max(returns)),
         "trained_steps": steps_text(group, "trained_steps"),
