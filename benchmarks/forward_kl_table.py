@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_meso.experiments.report import bootstrap_ci, load_runs
+from sb3_meso.experiments.runs import load_runs
+from sb3_meso.experiments.statistics import bootstrap_ci
 
 ENT_COEF_LINE = re.compile(r"^\|\s+ent_coef\s+\|\s+(\S+)\s+\|")
 

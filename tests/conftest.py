@@ -2,6 +2,7 @@ import json
 import math
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import pandas as pd
@@ -13,8 +14,16 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
 from sb3_meso.experiments import compare
-from sb3_meso.experiments.runner import FAIL_ENV_VAR
 from sb3_meso.experiments.store import RUN_FILE
+
+# The faults the compare tests inject (tests/hooks/compare_faults.py): in this process, and, through PYTHONPATH's
+# sitecustomize, in every process it starts (compare's workers)
+HOOKS = Path(__file__).parent / "hooks"
+sys.path.insert(0, str(HOOKS))
+os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(HOOKS), os.environ.get("PYTHONPATH")]))
+from compare_faults import FAIL_ENV_VAR, install  # noqa: E402
+
+install()
 
 # Small networks on 2 cores: one torch thread per test process is fastest and keeps pytest-xdist workers apart.
 th.set_num_threads(1)

@@ -122,3 +122,10 @@ def test_bf16_gradients_measuring_leaves_the_run_unchanged():
 def test_bf16_gradients_refuses_points_before_training(monkeypatch):
     with pytest.raises(SystemExit):
         run_script("bf16_gradients.py", ["--n-timesteps", "300", "--learning-starts", "100", "--points", "50"], monkeypatch)
+
+
+@pytest.mark.parametrize("script", sorted(path.name for path in (Path(__file__).parent.parent / "benchmarks").glob("*.py")))
+def test_every_benchmark_script_imports(script):
+    """A script whose imports moved under it fails here, not when a user reruns a committed table."""
+    path = Path(__file__).parent.parent / "benchmarks" / script
+    runpy.run_path(str(path), run_name="not_main")

@@ -9,11 +9,11 @@ import time
 
 import pandas as pd
 import pytest
+from compare_faults import KILL_ENV_VAR
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 from sb3_meso.checkpoint import STATE_FILE, checkpoint_dirs
 from sb3_meso.experiments import compare
-from sb3_meso.experiments.runner import KILL_ENV_VAR
 from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, RUN_FILE, ResultsStore
 
 RUN = "Pendulum-v1/meso/seed_0"

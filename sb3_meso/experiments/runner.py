@@ -30,11 +30,6 @@ from typing import Any
 from sb3_meso.experiments.spec import SPEC_KEYS, RunSpec, experiment_manager, zoo_hyperparams
 from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, ResultsStore, StoredRun
 
-# Set to "ALGO/ENV/SEED" to make that run raise (tests of the crash path without a broken env).
-FAIL_ENV_VAR = "SB3_MESO_COMPARE_FAIL"
-# ``<run name>@<step>``, or ``<run name>@checkpoint<K>``, several separated by commas: that run's process kills itself
-# with SIGKILL at that environment step, or in the middle of the K-th checkpoint it writes (the tests' kills)
-KILL_ENV_VAR = "SB3_MESO_COMPARE_KILL"
 # A dask worker runs in a temporary folder named <prefix><pid>@<host>@...: a folder left by a killed worker is
 # recognised, and removed, from its name
 RUN_TMP_PREFIX = "sb3_meso_run_"
@@ -114,8 +109,6 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     start = time.perf_counter()
     th.set_num_threads(spec.n_threads)
-    if os.environ.get(FAIL_ENV_VAR) == spec.name:
-        raise RuntimeError(f"failure injected by {FAIL_ENV_VAR}={spec.name}")
 
     exp_manager = experiment_manager(spec, out_dir)
     result = exp_manager.setup_experiment()
@@ -129,12 +122,6 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         verbose=1,
     )
     exp_manager.callbacks.append(metrics)
-    for kill in filter(None, os.environ.get(KILL_ENV_VAR, "").split(",")):
-        name, _, when = kill.partition("@")
-        if name == spec.name and when.startswith("checkpoint"):
-            _kill_in_checkpoint(int(when.removeprefix("checkpoint")))
-        elif name == spec.name:
-            exp_manager.callbacks.append(_kill_at(int(when)))
     info: dict[str, Any] = {}
     checkpoint_path = Path(spec.checkpoint_dir) if spec.checkpoint_dir else out_dir / CHECKPOINTS_DIR
     checkpoints = None
@@ -232,35 +219,6 @@ def _gradient_steps(model: Any) -> int:
         rollout = model.n_steps * model.n_envs
         return int(model._n_updates) * -(-rollout // getattr(model, "batch_size", rollout))
     return int(model._n_updates)
-
-
-def _kill_in_checkpoint(nth: int) -> None:
-    """SIGKILL this process once the ``nth`` checkpoint it writes is half written (``KILL_ENV_VAR``, for the tests)."""
-    from sb3_meso import checkpoint
-
-    write, written = checkpoint._write_durably, [0]
-
-    def write_then_maybe_die(path: Path, data: bytes) -> None:
-        write(path, data)
-        if path.name == checkpoint.STATE_FILE:
-            written[0] += 1
-            if written[0] == nth:
-                os.kill(os.getpid(), signal.SIGKILL)
-
-    checkpoint._write_durably = write_then_maybe_die
-
-
-def _kill_at(step: int) -> Any:
-    """A callback that SIGKILLs the run's process at an environment step (``KILL_ENV_VAR``, for the tests)."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class KillAt(BaseCallback):
-        def _on_step(self) -> bool:
-            if self.num_timesteps >= step:
-                os.kill(os.getpid(), signal.SIGKILL)
-            return True
-
-    return KillAt()
 
 
 def _learn_rest(exp_manager: Any, model: Any) -> None:
