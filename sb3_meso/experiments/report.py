@@ -302,7 +302,8 @@ def write_report(
         ]
     lines += [
         "Final return: mean over seeds of the deterministic policy's mean return at the last evaluation (at or before "
-        f"the step each run is read at: its budget, or the stage named above); 95% CI: percentile bootstrap over seeds ({N_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}), "
+        "the step each run is read at: its budget, or the stage named above); 95% CI: percentile bootstrap over seeds "
+        f"({N_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}), "
         f"from {MIN_SEEDS_FOR_CI} seeds on; with fewer seeds, the range [min, max] of the seeds instead, labelled "
         f"`range`, and no CI; IQM: interquartile mean over seeds, shown from {IQM_MIN_SEEDS} seeds on. Action "
         "smoothness: mean |a_t - a_(t-1)| in env action units (lower is smoother); control reward: episode sum of "
