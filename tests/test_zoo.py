@@ -428,3 +428,20 @@ def test_the_safe_loader_reads_what_the_zoo_writes():
     assert yaml.load(written, Loader=ZooFilesLoader) == OrderedDict(
         [("env_kwargs", {"a": 1}), ("pair", (1, 2)), ("policy", "MlpPolicy")]
     )
+
+
+def test_the_zoo_s_plot_scripts_run_on_a_plain_install(tmp_path):
+    """plot_train and all_plots import (arch, rliable and pandas together) and draw a tiny log folder."""
+    run = tmp_path / "logs" / "meso" / "Pendulum-v1_1"
+    run.mkdir(parents=True)
+    for i in range(2):
+        rows = "".join(f"{-1500 + 40 * k},200,{1.0 + k}\n" for k in range(30))
+        (run / f"{i}.monitor.csv").write_text('#{"t_start": 1700000000.0, "env_id": "Pendulum-v1"}\nr,l,t\n' + rows)
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    for args in (
+        ["rl_zoo3.plots.plot_train", "-a", "meso", "-e", "Pendulum-v1", "-f", "logs"],
+        ["rl_zoo3.plots.all_plots", "-a", "meso", "-e", "Pendulum-v1", "-f", "logs", "--no-display", "-o", "out"],
+    ):
+        result = subprocess.run([sys.executable, "-m", *args], cwd=tmp_path, env=env, capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr
+    assert (tmp_path / "out.pkl").is_file()
