@@ -101,7 +101,8 @@ def test_train_with_a_mistyped_algorithm_suggests_the_right_one():
 
 
 def test_compare_suggests_algorithms_and_keys():
-    from sb3_meso.experiments.grid import GridError, parse_algo_seeds, parse_hyperparams, validate_grid
+    from sb3_meso.experiments.arguments import GridError, parse_algo_seeds, parse_hyperparams
+    from sb3_meso.experiments.grid import validate_grid
 
     errors = validate_grid(["mseo", "sac"], ["Pendulum-v1"], {"mseo": {}, "sac": {"lerning_rate": 1e-3}})
     assert any(error.startswith("--algos: unknown algorithm 'mseo' (did you mean 'meso'?)") for error in errors)

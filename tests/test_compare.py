@@ -11,17 +11,9 @@ from conftest import ALGOS, ENV, EVAL_FREQ, FAIL_ENV_VAR, N_TIMESTEPS, RUN_DIRS,
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 from sb3_meso.experiments import compare
+from sb3_meso.experiments.arguments import GridError, parse_algo_seeds, parse_hyperparams, parse_per_env, parse_variants
 from sb3_meso.experiments.backends import run_grid
-from sb3_meso.experiments.grid import (
-    GridError,
-    build_grid,
-    parse_algo_seeds,
-    parse_hyperparams,
-    parse_per_env,
-    parse_variants,
-    unrunnable_here,
-    validate_grid,
-)
+from sb3_meso.experiments.grid import build_grid, unrunnable_here, validate_grid
 from sb3_meso.experiments.store import RUN_FILE
 
 # The tiny grid's PPO rollouts: n_envs 4 x this n_steps, which divides its budget (compare refuses a budget that is not

@@ -22,8 +22,9 @@ import pytest
 from conftest import ENV, FAIL_ENV_VAR, RUN_DIRS, tiny_grid
 
 from sb3_meso.experiments import backends, compare
+from sb3_meso.experiments.arguments import GridError, parse_per_env, parse_variants
 from sb3_meso.experiments.backends import run_grid
-from sb3_meso.experiments.grid import GridError, build_grid, parse_per_env, parse_variants, validate_grid
+from sb3_meso.experiments.grid import build_grid, validate_grid
 from sb3_meso.experiments.spec import RunSpec
 from sb3_meso.experiments.store import RUN_FILE, ResultsStore
 

@@ -9,19 +9,12 @@ import re
 import pytest
 
 from sb3_meso.experiments import compare
+from sb3_meso.experiments.arguments import parse_hyperparams
 from sb3_meso.experiments.backends import GridSummary, _differences
-from sb3_meso.experiments.grid import (
-    MAX_EVAL_SHARE,
-    EvaluationPlan,
-    build_grid,
-    cell_hyperparams,
-    check_training,
-    evaluation_warnings,
-    parse_hyperparams,
-    plan_evaluations,
-    plan_grid,
-)
+from sb3_meso.experiments.evaluation import MAX_EVAL_SHARE, EvaluationPlan, evaluation_warnings, plan_evaluations
+from sb3_meso.experiments.grid import build_grid, plan_grid
 from sb3_meso.experiments.store import RUN_FILE
+from sb3_meso.experiments.training_checks import cell_hyperparams, check_training
 
 ENV = "Pendulum-v1"
 ALGOS = ["meso", "sac", "td3", "ppo"]

@@ -18,7 +18,8 @@ from conftest import RUN_DIRS, TINY_ARGS, tiny_grid
 from sb3_meso.callbacks import EVALUATIONS_FILE
 from sb3_meso.experiments import compare, report
 from sb3_meso.experiments.backends import run_grid
-from sb3_meso.experiments.grid import build_grid, evaluation_warnings, plan_evaluations
+from sb3_meso.experiments.evaluation import evaluation_warnings, plan_evaluations
+from sb3_meso.experiments.grid import build_grid
 from sb3_meso.experiments.store import RUN_FILE, ResultsStore
 
 ENV = "Pendulum-v1"

@@ -175,9 +175,11 @@ NOT_TRAINING_CODE = {
     "version.py",
     "experiments/__init__.py",
     "experiments/aggregate.py",
+    "experiments/arguments.py",
     "experiments/backends.py",
     "experiments/claims.py",
     "experiments/compare.py",
+    "experiments/evaluation.py",
     "experiments/figures.py",
     "experiments/files.py",
     "experiments/grid.py",
@@ -186,6 +188,7 @@ NOT_TRAINING_CODE = {
     "experiments/statistics.py",
     "experiments/store.py",
     "experiments/tables.py",
+    "experiments/training_checks.py",
 }
 PACKAGE_FILES = sorted(path.relative_to(PACKAGE_DIR).as_posix() for path in PACKAGE_DIR.rglob("*.py"))
 

@@ -32,7 +32,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from sb3_meso.experiments.grid import GridError, duplicate_runs, estimated_cost
+from sb3_meso.experiments.arguments import GridError
+from sb3_meso.experiments.grid import duplicate_runs, estimated_cost
 from sb3_meso.experiments.runner import (
     COMMITTED,
     base_info,

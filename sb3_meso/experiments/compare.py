@@ -34,23 +34,27 @@ from typing import NoReturn
 from rich.console import Console
 from rich.markup import escape
 
-from sb3_meso.experiments.backends import DASK_CHECKPOINTS_DIR, BackendUnavailable, available_cores, run_grid
-from sb3_meso.experiments.grid import (
-    DEFAULT_ALGOS,
-    DEFAULT_CHECKPOINT_FREQ,
-    DEFAULT_ENVS,
-    DEFAULT_EVAL_FREQ,
-    DEFAULT_N_EVAL_EPISODES,
-    EVALUATIONS_PER_SHORT_RUN,
-    MAX_EVAL_SHARE,
-    MIN_EVALUATIONS,
+from sb3_meso.experiments.arguments import (
     GridError,
-    build_grid,
     check_counts,
     parse_algo_seeds,
     parse_hyperparams,
     parse_per_env,
     parse_variants,
+)
+from sb3_meso.experiments.backends import DASK_CHECKPOINTS_DIR, BackendUnavailable, available_cores, run_grid
+from sb3_meso.experiments.evaluation import (
+    DEFAULT_EVAL_FREQ,
+    DEFAULT_N_EVAL_EPISODES,
+    EVALUATIONS_PER_SHORT_RUN,
+    MAX_EVAL_SHARE,
+    MIN_EVALUATIONS,
+)
+from sb3_meso.experiments.grid import (
+    DEFAULT_ALGOS,
+    DEFAULT_CHECKPOINT_FREQ,
+    DEFAULT_ENVS,
+    build_grid,
     plan_grid,
     unrunnable_here,
     validate_grid,
