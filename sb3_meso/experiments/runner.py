@@ -158,22 +158,22 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
             exp_manager.learn(model)
     except TrainingPaused as paused:
         print(f"paused: {paused}")
-        metrics.eval_env.close()
-        stages.append(_stage_record(started_at, start, from_step, paused.step))
+        info.update(status="paused", paused_at=paused.step)
+    if "paused_at" not in info:
+        # ExperimentManager.learn swallows KeyboardInterrupt: an interrupted run must not count as finished.
+        if model.num_timesteps < exp_manager.n_timesteps:
+            raise KeyboardInterrupt(f"training stopped at {model.num_timesteps} of {exp_manager.n_timesteps} steps")
+        if spec.save_model:
+            exp_manager.save_trained_model(model)
+    metrics.eval_env.close()
+    stages.append(_stage_record(started_at, start, from_step, int(model.num_timesteps)))
+    if "paused_at" in info:
         # Beside the checkpoints, so that the next stage's run.json lists every stage
         (checkpoint_path / STAGES_FILE).write_text(json.dumps(stages, indent=1))
-        info.update(status="paused", paused_at=paused.step, trained_steps=paused.step, gradient_steps=_gradient_steps(model))
-        return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), "stages": stages, **info}
-    # ExperimentManager.learn swallows KeyboardInterrupt: an interrupted run must not count as finished.
-    if model.num_timesteps < exp_manager.n_timesteps:
-        raise KeyboardInterrupt(f"training stopped at {model.num_timesteps} of {exp_manager.n_timesteps} steps")
-    if spec.save_model:
-        exp_manager.save_trained_model(model)
-    metrics.eval_env.close()
-    # The checkpoints served their purpose; a finished run's folder holds its results only
-    shutil.rmtree(checkpoint_path, ignore_errors=True)
+    else:
+        # The checkpoints served their purpose; a finished run's folder holds its results only
+        shutil.rmtree(checkpoint_path, ignore_errors=True)
     info["trained_steps"], info["gradient_steps"] = int(model.num_timesteps), _gradient_steps(model)
-    stages.append(_stage_record(started_at, start, from_step, int(model.num_timesteps)))
     return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), "stages": stages, **info}
 
 
