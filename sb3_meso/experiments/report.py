@@ -104,7 +104,7 @@ def aggregate_lines(
     :param runs: the finished runs that trained (every statistic is over them)
     :param all_runs: every finished run (the untrained policy's return is the step-0 evaluation of each)
     :param pairs: the claims pairs, listed first among the pairs
-    :param comparison: as :func:`comparisons` returns it, for ``runs``
+    :param comparison: as :func:`~sb3_meso.experiments.claims.comparisons` returns it, for ``runs``
     :param figures: the figures folder
     :param rel: its path relative to the report
     :return: the section's Markdown lines
@@ -222,7 +222,7 @@ def write_report(
     :param output_dir: where to write (default: ``results_dir``)
     :param claims: ``(algorithm, baseline)`` pairs whose claims table to write (a pair without runs gets a line saying so)
     :param at: judge every run at this step of its schedule (default: each cell at the largest step all of its runs
-        reached; see :func:`load_runs`)
+        reached; see :func:`~sb3_meso.experiments.runs.load_runs`)
     :param thresholds: ``(env, return)`` pairs: also judge the steps each run took to that mean return on that task
     :return: the path of ``report.md``, and what was left out (folder, reasons): runs incomplete or damaged, and
         cells whose runs have different settings

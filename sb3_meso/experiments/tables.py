@@ -44,7 +44,7 @@ def summarize(runs: Sequence[dict[str, Any]]) -> pd.DataFrame:
     The report's table: one row per (env, algo), and a row of its own for the runs of a cell that did not train
     (:func:`did_not_train`).
 
-    :param runs: finished runs from :func:`load_runs`
+    :param runs: finished runs from :func:`~sb3_meso.experiments.runs.load_runs`
     :return: columns ``env, algo, n_seeds, seeds, timesteps, schedule`` (the runs' budget, which their schedules
         follow), ``final_return_mean, ci_low, ci_high, iqm,
         action_smoothness, ctrl_reward, wall_time_s, final_return_min, final_return_max, trained_steps,
