@@ -5,16 +5,15 @@ between the lines ``<!-- at-a-glance:start -->`` and ``<!-- at-a-glance:end -->`
     python benchmarks/at_a_glance.py           # rewrite README.md's block
     python benchmarks/at_a_glance.py --check   # exit 1 if README.md's block is not what it would write
 
-It reads each grid's committed ``report.md`` (the claims tables' rows across tasks, which ``sb3-meso report``
-computes with rliable) and ``summary.csv`` (the steps each task ran), so it needs no training and no install: the
-standard library only.
+It reads each grid's committed ``claims.csv`` (the claims tables as data: the rows across tasks, which ``sb3-meso
+report`` computes with rliable, and the pairs without runs) and ``summary.csv`` (the steps each task ran), so it
+needs no training and no install: the standard library only.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -26,8 +25,7 @@ RESULTS = Path("benchmarks") / "results"
 GRIDS = ("short_budget", "forward_kl", "mid_budget", "family", "budget_100k")
 PAPER_STEPS = 1_000_000
 START, END = "<!-- at-a-glance:start -->", "<!-- at-a-glance:end -->"
-RETURN_CLAIM = "return at least the baseline's (Fig. 4)"
-PAIR_HEADING = re.compile(r"^### (\S+) vs (\S+)$")
+RETURN_MEASURE = "final_return"
 
 
 def budget(summary: Path) -> tuple[str, int]:
@@ -63,26 +61,21 @@ def budget(summary: Path) -> tuple[str, int]:
     return f"{read} of a {span(list(schedules.values()), thousands)}-step schedule", len(steps)
 
 
-def return_verdicts(report: Path) -> list[str]:
+def return_verdicts(claims: Path) -> list[str]:
     """
-    :param report: a grid's ``report.md``
+    :param claims: a grid's ``claims.csv``
     :return: per claims pair, its probability of improvement on final return across tasks with its CI and verdict
-        (``P(meso > sac) = 0.520 [0.300, 0.740]: **inconclusive**``), or the report's line saying why it has none
+        (``P(meso > sac) = 0.520 [0.300, 0.740]: **inconclusive**``), or why it has none (``meso vs td3: no finished
+        runs of `td3```)
     """
-    verdicts, pair = [], None
-    for line in report.read_text().splitlines():
-        heading = PAIR_HEADING.match(line)
-        if heading:
-            pair = heading.groups()
-        elif line.startswith("## "):
-            pair = None
-        elif pair and line.startswith("| across ") and f"| {RETURN_CLAIM} |" in line:
-            cells = [cell.strip() for cell in line.strip("|").split("|")]
-            verdict, numbers = cells[2], cells[4]
-            # "P(a > b) = 0.5 [0.2, 0.8] (2 tasks, 5 vs 5 seeds per task)": the seeds go, the CI stays
-            verdicts.append(f"{numbers.split(' (', 1)[0]}: {verdict}")
-        elif line.startswith("No claims table for "):
-            verdicts.append(line[len("No claims table for ") :].rstrip("."))
+    verdicts = []
+    with claims.open(newline="") as file:
+        for row in csv.DictReader(file):
+            if row["verdict"] == "no claims table":
+                verdicts.append(f"`{row['algo']}` vs `{row['baseline']}`: {row['numbers']}")
+            elif row["task"].startswith("across ") and row["measure"] == RETURN_MEASURE:
+                # "P(a > b) = 0.5 [0.2, 0.8] (2 tasks, 5 vs 5 seeds per task)": the seeds go, the CI stays
+                verdicts.append(f"{row['numbers'].split(' (', 1)[0]}: **{row['verdict']}**")
     return verdicts
 
 
@@ -92,7 +85,8 @@ def block() -> str:
         "**The evidence at a glance** (written by `benchmarks/at_a_glance.py` from the committed reports): for each "
         "claims pair, the probability that a run of the first algorithm ends above a run of the second on a task, "
         "averaged over the grid's tasks, with its 95% stratified-bootstrap CI over seeds (rliable) and its verdict "
-        "(holds only when the whole CI lies above 0.5; see [`docs/statistics.md`](docs/statistics.md)). A run's "
+        "(holds only when its CI at the Bonferroni level over the report's rows across tasks lies above 0.5 under each "
+        "of 5 bootstrap seeds; see [`docs/statistics.md`](docs/statistics.md)). A run's "
         "schedule is the budget its alpha' anneals over: a grid whose runs are each their own schedule ran shorter "
         "runs than the paper's 1M, not the paper's runs stopped early.",
         "",
@@ -103,7 +97,7 @@ def block() -> str:
     for grid in GRIDS:
         folder = RESULTS / grid
         share, tasks = budget(ROOT / folder / "summary.csv")
-        verdicts = return_verdicts(ROOT / folder / "report.md") or ["no claims pair"]
+        verdicts = return_verdicts(ROOT / folder / "claims.csv") or ["no claims pair"]
         lines.append(f"| [`{grid}`]({folder.as_posix()}/) | {share} | {tasks} | {'<br>'.join(verdicts)} |")
     return "\n".join(lines)
 

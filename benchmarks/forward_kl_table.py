@@ -7,7 +7,7 @@ command: one with ``forward_kl_gradient="score"`` (the default), one from before
 
 Per environment and per seed, at the last evaluation: the deterministic policy's return, the policy's std (Fig. 6),
 the mean absolute difference of consecutive actions (Fig. 5), and the last logged ``train/ent_coef`` of the run's
-log. The mean return comes with its 95% bootstrap CI over seeds (the report's own statistics code).
+log. The mean return comes with its 95% t-interval over seeds (the report's own statistics code).
 """
 
 import argparse
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from sb3_meso.experiments.runs import load_runs
-from sb3_meso.experiments.statistics import bootstrap_ci
+from sb3_meso.experiments.statistics import t_interval
 
 ENT_COEF_LINE = re.compile(r"^\|\s+ent_coef\s+\|\s+(\S+)\s+\|")
 
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     ]
     failed = [*score_failed, *(r for r in pathwise_failed if r["algo"] in ("meso", "sac"))]
     print(
-        "| env | variant | seeds | final return, mean [95% CI] | policy std per seed (mean) | "
+        "| env | variant | seeds | final return, mean [95% t-interval] | policy std per seed (mean) | "
         "mean abs. action difference per seed (mean) | final ent_coef per seed (mean) |"
     )
     print("| --- | --- | --- | --- | --- | --- | --- |")
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
             if not group:
                 continue
             returns = [row["return"] for row in group]
-            low, high = bootstrap_ci(returns)
+            low, high = t_interval(returns)
             columns = {key: [row[key] for row in group] for key in ("policy_std", "action_diff", "ent_coef")}
             print(
                 f"| {env} | {variant} | {' '.join(str(row['seed']) for row in group)} | "

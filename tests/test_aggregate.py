@@ -15,15 +15,14 @@ import pytest
 from conftest import write_run_folder
 
 from sb3_meso.experiments import aggregate, report
-from sb3_meso.experiments import claims as claims_module
 from sb3_meso.experiments import figures as figures_module
-from sb3_meso.experiments.claims import claim_rows, comparisons
+from sb3_meso.experiments.claims import CLAIMS, claim_rows, comparisons
 from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR, band_note, policy_families
+from sb3_meso.experiments.reference_scores import ReferenceScore
 from sb3_meso.experiments.runs import load_runs
-from sb3_meso.experiments.statistics import bootstrap_ci, overlap_p_value
 from sb3_meso.experiments.tables import steps_text
 
-RETURN_CLAIM = "return at least the baseline's (Fig. 4)"
+RETURN_CLAIM = CLAIMS[0].text
 
 
 def _write_run(root: Path, env: str, algo: str, seed: int, returns, **recorded) -> None:
@@ -45,8 +44,13 @@ def _write_run(root: Path, env: str, algo: str, seed: int, returns, **recorded) 
 
 @pytest.fixture
 def few_reps(monkeypatch):
-    """Fewer bootstrap replications, for tests that check point estimates and rules, not a CI's digits."""
+    """
+    Fewer bootstrap replications, for tests that check point estimates and rules, not a CI's digits; and reference
+    scores for the made-up tasks (0 and 1 of their normalisation).
+    """
     monkeypatch.setattr(aggregate, "AGGREGATE_REPS", 200)
+    for task, zero, one in (("T1", 0.0, 30.0), ("T2", -100.0, -70.0), ("T", 0.0, 30.5)):
+        monkeypatch.setitem(aggregate.REFERENCE_SCORES, task, ReferenceScore(zero, 10, one, f"made up for {task}"))
 
 
 def _section(markdown: str, heading: str) -> str:
@@ -108,8 +112,8 @@ def test_aggregates_of_a_made_up_grid_by_hand(tmp_path, few_reps):
     report.write_report(tmp_path)
     markdown = (tmp_path / report.REPORT_FILE).read_text()
     across = _section(markdown, "## Across tasks")
-    assert "| T1 | 0.0 (10 runs) | 30.0 (meso) |" in across
-    assert "| T2 | -100.0 (10 runs) | -70.0 (meso) |" in across
+    assert "| T1 | 0.0 | 30.0 | made up for T1 |" in across
+    assert "| T2 | -100.0 | -70.0 | made up for T2 |" in across
     # normalised: meso 1/3, 2/3, 1, 4/3, 5/3 on both tasks; IQM of the 10 = mean(2/3, 2/3, 1, 1, 4/3, 4/3) = 1
     # sac: 0 .. 4/3 on T1, 1/6 .. 3/2 on T2; IQM = mean(1/3, 1/2, 2/3, 5/6, 1, 7/6) = 0.75
     iqm_rows = {
@@ -119,22 +123,36 @@ def test_aggregates_of_a_made_up_grid_by_hand(tmp_path, few_reps):
     assert [cell.strip() for cell in iqm_rows["sac"][:2]] == ["5", "0.750"]
     # P(meso > sac): T1 15 wins and 4 ties of 25 pairs = 0.68; T2 15 wins of 25 = 0.6; mean 0.64
     pair = next(line for line in _section(markdown, "### Probability of improvement").splitlines() if "meso vs sac" in line)
-    assert "P(meso > sac) = 0.640 [" in pair and "(2 tasks, 5 vs 5 seeds per task)" in pair
+    assert "P(meso > sac) = 0.640 [" in pair and "(2 tasks, 5 vs 5 seeds per task;" in pair
     low, high = (float(x) for x in pair.split("[")[1].split("]")[0].split(","))
-    assert low <= 0.64 <= high
-    verdict = aggregate.aggregate_verdict(low, high)
-    named = {"holds": "meso better", "contradicted": "sac better"}.get(verdict, verdict)
-    assert f"**{named}**" in pair
+    assert low <= 0.64 <= high < 1.0 and low < 0.5
+    # the 95% CI holds 0.5, so the wider Bonferroni CI (6 rows: the 6 claims of the one pair) holds it too
+    verdict = "inconclusive"
+    assert "Bonferroni over 6 rows), the same under bootstrap seeds 0-4" in pair and "**inconclusive**" in pair
     claims = _section(markdown, "### meso vs sac")
     total = next(line for line in claims.splitlines() if line.startswith("| across 2 tasks") and RETURN_CLAIM in line)
     assert f"**{verdict}**" in total and "P(meso > sac) = 0.640 [" in total
     # control cost is measured on neither task: no aggregate verdict
-    assert "| across 2 tasks | control cost lower (Table II: `reward_ctrl` closer to 0) | **n/a** |" in claims
+    assert f"| across 2 tasks | {CLAIMS[2].text} | outside the family | **n/a** |" in claims
     for name in ("profiles", "sample_efficiency"):
         assert (tmp_path / FIGURES_DIR / FIGURE_FILES[name]).stat().st_size > 5_000
 
 
 # --- the verdict rule at its edges -----------------------------------------------------------------------
+
+
+def test_an_aggregate_verdict_that_depends_on_the_bootstrap_seed_is_inconclusive(monkeypatch):
+    # Under seed 0 the CI lies above 0.5, under the others it touches it: no stable verdict
+    def fake(scores_a, scores_b, with_ci=True, seed=0, confidence=0.95):
+        return aggregate.Estimate(0.7, 0.52 if seed == 0 else 0.5, 0.9)
+
+    monkeypatch.setattr(aggregate, "probability_of_improvement", fake)
+    values = {"T": [1.0, 2.0, 3.0, 4.0, 5.0]}
+    result = aggregate.compare(values, values, ["T"], ("a", "b"), family_size=4)
+    assert result.verdict == "inconclusive"
+    assert "98.75% level (Bonferroni over 4 rows)" in result.text and "no (holds under 1, inconclusive under 4)" in result.text
+    monkeypatch.setattr(aggregate, "probability_of_improvement", lambda *args, **kwargs: aggregate.Estimate(0.7, 0.52, 0.9))
+    assert aggregate.compare(values, values, ["T"], ("a", "b"), family_size=4).verdict == "holds"
 
 
 def test_aggregate_verdict_edges():
@@ -194,17 +212,6 @@ def test_holm_on_known_p_values():
     assert aggregate.holm_rejections([]) == []
 
 
-def test_the_overlap_p_value_is_the_plain_verdicts_test():
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        a, b = rng.normal(0.0, 1.0, size=5), rng.normal(rng.uniform(0, 3), 1.0, size=5)
-        (low_a, high_a), (low_b, high_b) = bootstrap_ci(a), bootstrap_ci(b)
-        separated = low_a > high_b or low_b > high_a
-        assert (overlap_p_value(a, b) <= 0.05) == separated
-    assert overlap_p_value([1.0, 1.1, 1.2, 1.3, 1.4], [5.0, 5.1, 5.2, 5.3, 5.4]) == 0.0
-    assert overlap_p_value([1.0, 2.0, 3.0, 4.0, 5.0], [1.0, 2.0, 3.0, 4.0, 5.0]) == 1.0
-
-
 def test_the_claims_section_counts_its_cells_and_corrects_them(tmp_path, few_reps):
     # one task: meso's return far above sac's (p < 1e-4); its smoothness 0.10-0.14 against sac's: the same values
     for seed in range(5):
@@ -212,19 +219,26 @@ def test_the_claims_section_counts_its_cells_and_corrects_them(tmp_path, few_rep
         _write_run(tmp_path, "T", "sac", seed, [0.0, 40.0, 50.0 + seed])
     report.write_report(tmp_path)
     markdown = (tmp_path / report.REPORT_FILE).read_text()
-    # judged: return, smoothness, policy std, Q spikiness and relative Q spikiness (control cost: not measured)
-    assert "**5 per-task cells are judged** here (every pair together): if no claim were true, about 0.2 of them" in markdown
+    # judged: return, smoothness and policy std (control cost: not measured; Q spikiness: no evaluation after the
+    # warm-up's two); no plan.yml, so all three are exploratory and all are in Holm's family
+    assert "**3 cells are in Holm's family.**" in markdown and "**No analysis plan** (no plan.yml in" in markdown
     claims = _section(markdown, "### meso vs sac")
     cells = {
-        line.split("|")[2].strip(): [c.strip() for c in line.split("|")[3:7]]
+        line.split("|")[2].strip(): [c.strip() for c in line.split("|")[3:9]]
         for line in claims.splitlines()
         if line.startswith("| T ")
     }
-    assert cells[RETURN_CLAIM][:2] == ["**holds**", "**holds**"] and cells[RETURN_CLAIM][3] == "< 0.0001"
-    # the same smoothness, std and Q on both sides: p = 1, inconclusive either way
-    smoother = "consecutive actions smoother (Fig. 5: lower mean abs(a_t - a_(t-1)))"
-    assert cells[smoother] == ["**inconclusive**", "**inconclusive**", cells[smoother][2], "1"]
-    assert cells["control cost lower (Table II: `reward_ctrl` closer to 0)"][:2] == ["**n/a**", "-"]
+    plan, verdict, holm, _, difference, p_values = cells[RETURN_CLAIM]
+    assert (plan, verdict, holm) == ("exploratory", "**holds**", "**holds**")
+    # 100 + seed vs 50 + seed: a difference of 50 exactly, every seed; the permutation test's floor, 2/252
+    assert difference.startswith("50 [") and p_values == "< 0.0001 / 0.0079 (exact); paired t: < 0.0001"
+    # the same smoothness and std on both sides: p = 1, inconclusive either way
+    smoother = CLAIMS[1].text
+    assert (
+        cells[smoother][1:3] == ["**inconclusive**", "**inconclusive**"] and cells[smoother][5] == "1 / 1 (exact); paired t: 1"
+    )
+    assert cells[CLAIMS[2].text][1:3] == ["**n/a**", "-"]
+    assert cells[CLAIMS[5].text][1:3] == ["**n/a**", "-"]
 
 
 # --- honest intervals and panels ----------------------------------------------------------------------------------
@@ -259,7 +273,7 @@ def test_below_5_seeds_tables_and_figures_show_ranges(tmp_path, monkeypatch, few
 
 
 def test_band_note():
-    assert band_note([5, 7]) == "band: 95% bootstrap CI over seeds"
+    assert band_note([5, 7]) == "band: 95% t-interval of the mean over seeds"
     assert band_note([2, 3]) == "band: range of the seeds (min to max; below 5 seeds, no CI)"
     assert "or the range (min to max) for a curve of fewer than 5 seeds" in band_note([5, 3])
 
@@ -331,7 +345,7 @@ def test_at_a_glance_reads_the_return_row_across_tasks(tmp_path, few_reps):
     at_a_glance = _at_a_glance()
     _two_task_grid(tmp_path)
     report.write_report(tmp_path, claims=[("meso", "sac"), ("meso", "td3")])
-    (verdict, missing) = at_a_glance.return_verdicts(tmp_path / report.REPORT_FILE)
+    (verdict, missing) = at_a_glance.return_verdicts(tmp_path / report.CLAIMS_FILE)
     assert re.fullmatch(r"P\(meso > sac\) = 0\.640 \[\d\.\d{3}, \d\.\d{3}\]: \*\*(holds|inconclusive)\*\*", verdict), verdict
     assert missing == "`meso` vs `td3`: no finished runs of `td3`"
     # T1 and T2 ran 200 steps: 0.02% of the paper's 1M
@@ -346,8 +360,6 @@ def test_at_a_glance_reads_the_return_row_across_tasks(tmp_path, few_reps):
 
 
 def test_verdicts_by_budget_side_by_side(tmp_path, few_reps, monkeypatch):
-    # The side-by-side table shows no p-values: skip their bootstraps
-    monkeypatch.setattr(claims_module, "overlap_p_value", lambda values_a, values_b: math.nan)
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "verdicts_by_budget.py"
     spec = importlib.util.spec_from_file_location("verdicts_by_budget", script)
     module = importlib.util.module_from_spec(spec)

@@ -2,7 +2,6 @@
 
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -54,18 +53,17 @@ def test_console_script_is_declared():
 
 
 @pytest.mark.parametrize("argv", [["--version"], ["--help"]])
-def test_version_and_help_start_without_torch_in_under_5_seconds(argv):
-    code = f"import sys; from sb3_meso import cli; cli.main({argv!r}); print('torch' in sys.modules)"
-    start = time.perf_counter()
+def test_version_and_help_answer_without_importing_torch(argv):
+    """The light commands import neither torch nor SB3 (what made them slow), in-process and as the console entry."""
+    code = (
+        f"import sys; from sb3_meso import cli; cli.main({argv!r}); "
+        "print('torch' in sys.modules, 'stable_baselines3' in sys.modules)"
+    )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    elapsed = time.perf_counter() - start
     assert result.returncode == 0, result.stderr
-    assert result.stdout.splitlines()[-1] == "False", "sb3-meso imported torch to answer"
-    assert elapsed < 5.0, f"sb3-meso {argv[0]} took {elapsed:.1f} s"
-    # and through the console script's entry, in its own process
-    start = time.perf_counter()
+    assert result.stdout.splitlines()[-1] == "False False", "sb3-meso imported torch or SB3 to answer"
     result = subprocess.run([sys.executable, "-m", "sb3_meso.cli", *argv], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0 and "sb3-meso" in result.stdout and time.perf_counter() - start < 5.0
+    assert result.returncode == 0 and "sb3-meso" in result.stdout
 
 
 def test_the_package_still_gives_its_classes():

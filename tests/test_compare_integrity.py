@@ -245,6 +245,15 @@ def test_variant_names_stay_in_the_layout_and_name_no_algorithm(tmp_path, capsys
     assert not results.exists() and not list(tmp_path.rglob("seed_*"))
 
 
+def test_a_variant_name_longer_than_a_folder_name_is_refused_before_any_run(tmp_path, capsys):
+    results = tmp_path / "results"
+    name = "v" * 300
+    assert run_compare([*FAST, "--seeds", "0", "--variant", f"{name}=meso:beta=0.5", "--results-dir", str(results)]) == 2
+    out = capsys.readouterr().out
+    assert "nothing was run" in out and "is 300 bytes long, longer than a folder name may be (255)" in out
+    assert not results.exists()
+
+
 def test_a_variant_without_its_key_says_so():
     errors: list[str] = []
     parse_variants(["x=meso:", "y=meso:=1"], ["meso"], errors)
@@ -322,6 +331,14 @@ def test_a_full_disk_leaves_a_committed_run_and_no_temporary_file(grid_copy, mon
         (["--eval-freq", "abc"], "--eval-freq: 'abc' is not N or ENV=N"),
         (["--algo-seeds", "meso=x"], "--algo-seeds: 'meso=x' has a seed that is not an integer"),
         (["--seeds", "-1"], "negative seed"),
+        (["--seeds", "4294967296"], "is given the seed 4294967296, above 4294967295"),
+        (
+            ["--hyperparams", "meso:learning_starts=1e2"],
+            "the value '1e2' of 'meso:learning_starts=1e2' reads as the text '1e2', not a number (YAML 1.1 needs a dot "
+            "and a signed exponent): write 100",
+        ),
+        (["--hyperparams", "meso:learning_rate=3e-4"], "write 0.0003"),
+        (["--hyperparams", "meso:batch_size=0"], "batch_size 0 is below 1"),
     ],
 )
 def test_bad_numbers_are_usage_errors_before_the_lock(tmp_path, capsys, extra, message):

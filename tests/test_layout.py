@@ -183,6 +183,8 @@ NOT_TRAINING_CODE = {
     "experiments/figures.py",
     "experiments/files.py",
     "experiments/grid.py",
+    "experiments/plan.py",
+    "experiments/reference_scores.py",
     "experiments/report.py",
     "experiments/runs.py",
     "experiments/statistics.py",

@@ -13,12 +13,15 @@ from scipy import stats
 from sb3_meso.callbacks import EVALUATIONS_FILE
 from sb3_meso.experiments import figures as figures_module
 from sb3_meso.experiments import report
-from sb3_meso.experiments.claims import claim_verdict
+from sb3_meso.experiments.claims import CLAIMS, claim_verdict
 from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR, heatmap_file, plot_over_training
 from sb3_meso.experiments.runs import load_runs
-from sb3_meso.experiments.statistics import bootstrap_ci, iqm
+from sb3_meso.experiments.statistics import iqm, t_interval
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+RETURN_CLAIM = CLAIMS[0].text
 
 
 def _table_rows(markdown: str, env: str) -> dict[str, list[str]]:
@@ -30,14 +33,10 @@ def _table_rows(markdown: str, env: str) -> dict[str, list[str]]:
 
 
 def _ci(values):
-    result = stats.bootstrap(
-        (np.asarray(values, dtype=float),),
-        np.mean,
-        n_resamples=10_000,
-        method="percentile",
-        rng=np.random.default_rng(0),
-    )
-    return f"[{result.confidence_interval.low:.1f}, {result.confidence_interval.high:.1f}]"
+    """Student's t-interval of the mean, by hand."""
+    x = np.asarray(values, dtype=float)
+    half = stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / np.sqrt(len(x))
+    return f"[{x.mean() - half:.1f}, {x.mean() + half:.1f}]"
 
 
 def _assert_figures(output: Path, envs):
@@ -57,18 +56,22 @@ def test_report_on_tiny_grid(tmp_path_factory, tmp_path):
     assert sorted(rows) == sorted(ALGOS)
     for algo in ALGOS:
         runs = [results / ENV / algo / f"seed_{seed}" for seed in SEEDS]
-        finals = [pd.read_csv(run / EVALUATIONS_FILE).iloc[-1] for run in runs]
+        evaluations = [pd.read_csv(run / EVALUATIONS_FILE) for run in runs]
+        finals = [e.iloc[-1] for e in evaluations]
         infos = [json.loads((run / "run.json").read_text()) for run in runs]
-        returns = [f["mean_return"] for f in finals]
-        n_seeds, steps, mean, ci, iqm, smooth, ctrl, wall, trained, gradient = rows[algo]
+        # The final window: the evaluations of the last 10% of the budget
+        budget = infos[0]["n_timesteps"]
+        returns = [e.loc[e["timesteps"] >= budget - round(0.1 * budget), "mean_return"].mean() for e in evaluations]
+        n_seeds, steps, mean, ci, iqm, last, smooth, ctrl, ctrl_max, per_step, wall, trained, gradient = rows[algo]
         assert int(n_seeds) == len(SEEDS)
         assert int(steps) == int(finals[0]["timesteps"])
         assert mean == f"{np.mean(returns):.1f}"
-        # 2 seeds < MIN_SEEDS_FOR_CI: the range, labelled as one, not a bootstrap CI
+        assert last == f"{np.mean([f['mean_return'] for f in finals]):.1f}"
+        # 2 seeds < MIN_SEEDS_FOR_CI: the range, labelled as one, not an interval
         assert ci == f"range [{min(returns):.1f}, {max(returns):.1f}]"
         assert iqm == "n/a"  # 2 seeds < IQM_MIN_SEEDS
         assert smooth == f"{np.mean([f['action_smoothness'] for f in finals]):.4f}"
-        assert ctrl == "n/a"  # Pendulum reports no reward_ctrl
+        assert ctrl == ctrl_max == per_step == "n/a"  # Pendulum reports no reward_ctrl
         assert wall == f"{np.mean([info['wall_time_s'] for info in infos]):.0f}"
         # what the runner recorded: the seeds of a cell train the same steps
         assert trained == str(infos[0]["trained_steps"]) and gradient == str(infos[0]["gradient_steps"])
@@ -87,6 +90,7 @@ def _write_run(root: Path, env: str, algo: str, seed: int, returns, smoothness, 
     rows = [
         {
             "mean_return": ret,
+            "mean_ep_length": 10.0 * (i + 1),
             "action_smoothness": smoothness[i],
             "ctrl_reward": ctrl[i],
             "policy_std": 0.5 - 0.1 * i if algo != "td3" else math.nan,
@@ -122,9 +126,24 @@ def test_report_numbers_on_hand_made_results(tmp_path):
     _assert_figures(tmp_path, ["Hopper-v5"])
     rows = _table_rows(markdown, "Hopper-v5")
     assert list(rows) == ["meso", "td3"]
-    # meso: smoothness mean(0.1 .. 0.5) = 0.3; ctrl mean(-2 .. -6) = -4.0; wall mean(10 .. 50) = 30; these run.json
-    # files record no trained steps (as the committed grids')
-    assert rows["meso"] == ["5", "200", "22.0", _ci(finals), "3.0", "0.3000", "-4.0000", "30", "not recorded", "not recorded"]
+    # meso: smoothness mean(0.1 .. 0.5) = 0.3; ctrl mean(-2 .. -6) = -4.0, Table II's max -2.0, per step (episodes
+    # of 30 steps at the last evaluation) -4/30; wall mean(10 .. 50) = 30; these run.json files record no trained
+    # steps (as the committed grids'). The final window of a 200-step budget holds the last evaluation only.
+    assert rows["meso"] == [
+        "5",
+        "200",
+        "22.0",
+        _ci(finals),
+        "3.0",
+        "22.0",
+        "0.3000",
+        "-4.0000",
+        "-2.0000",
+        f"{-4 / 30:.5f}",
+        "30",
+        "not recorded",
+        "not recorded",
+    ]
     # td3: 3 seeds, below MIN_SEEDS_FOR_CI: its range, not a CI
     assert rows["td3"] == [
         "3",
@@ -132,14 +151,17 @@ def test_report_numbers_on_hand_made_results(tmp_path):
         "30.0",
         "range [10.0, 60.0]",
         "n/a",
+        "30.0",
         "0.2000",
         "-2.0000",
+        "-1.0000",
+        f"{-2 / 30:.5f}",
         "7",
         "not recorded",
         "not recorded",
     ]
     lo, hi = (float(x) for x in rows["meso"][3].strip("[]").split(","))
-    assert 1.0 <= lo < 22.0 < hi <= 100.0
+    assert lo < 22.0 < hi  # a t-interval, unlike a percentile bootstrap, may reach past the values
     assert "`td3/Hopper-v5/3`: RuntimeError: boom" in markdown
     assert "8 finished run(s), 1 failed" in markdown
 
@@ -154,9 +176,9 @@ def test_curves_with_few_points_have_markers(tmp_path_factory, monkeypatch):
     assert lines and all(line.get_marker() == "o" for line in lines)
 
 
-def test_bootstrap_and_iqm_edge_cases():
-    assert bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)
-    assert all(math.isnan(v) for v in bootstrap_ci([1.0]))
+def test_interval_and_iqm_edge_cases():
+    assert t_interval([2.0, 2.0, 2.0]) == (2.0, 2.0)
+    assert all(math.isnan(v) for v in t_interval([1.0]))
     assert iqm([5.0, 1.0, 100.0, 3.0, 2.0]) == pytest.approx(10.0 / 3.0)  # middle three: 2, 3, 5
     assert math.isnan(iqm([1.0, 2.0, 3.0, 4.0]))
 
@@ -185,14 +207,15 @@ def test_claims_table_verdicts(tmp_path, monkeypatch):
     markdown = (tmp_path / report.REPORT_FILE).read_text()
     section = markdown.split("### meso vs sac")[1].split("###")[0]
     verdicts = {
-        row.split("|")[2].strip(): row.split("|")[3].strip() for row in section.splitlines() if row.startswith("| Hopper")
+        row.split("|")[2].strip(): row.split("|")[4].strip() for row in section.splitlines() if row.startswith("| Hopper")
     }
-    assert verdicts["return at least the baseline's (Fig. 4)"] == "**holds**"
+    assert verdicts[RETURN_CLAIM] == "**holds**"
     assert verdicts["consecutive actions smoother (Fig. 5: lower mean abs(a_t - a_(t-1)))"] == "**holds**"
-    # the same std in both (the helper writes 0.5 - 0.1 i): CIs equal, overlapping
+    # the same std in both (the helper writes 0.5 - 0.1 i): no difference
     assert verdicts["policy std above the baseline's (Fig. 6)"] == "**inconclusive**"
-    # sac's control reward -1.0 .. -1.4 against meso's -1.0: meso's CI is the point -1.0, above sac's
-    assert verdicts["control cost lower (Table II: `reward_ctrl` closer to 0)"] == "**holds**"
+    # sac's control reward -1.0 .. -1.4 against meso's -1.0 everywhere: Welch p 0.047, the exact permutation test's
+    # 12/252 = 0.048 (sac's seed 0 ties meso's values): both just below 0.05
+    assert verdicts["control cost lower (Table II: episode sum of `reward_ctrl` closer to 0)"] == "**holds**"
     ppo = markdown.split("### meso vs ppo")[1].split("##")[0]
     assert "too few seeds for a verdict" in ppo and "(5 vs 2 seeds)" in ppo
     # ppo's 2 seeds show their range, not a CI: final returns 20 and 21
@@ -209,3 +232,15 @@ def test_claim_verdict_directions():
     assert claim_verdict(low, low, higher=True)[0] == "inconclusive"
     assert claim_verdict(low[:4], high, higher=True)[0] == "too few seeds for a verdict"
     assert claim_verdict([math.nan] * 5, high, higher=True)[0] == "n/a"
+
+
+@pytest.mark.parametrize("bad", [math.inf, -math.inf, math.nan])
+def test_a_run_with_an_infinite_or_missing_return_is_listed_as_damaged(tmp_path, bad):
+    for seed in range(2):
+        final = bad if seed == 1 else 3.0
+        _write_run(tmp_path, "Hopper-v5", "meso", seed, [0.0, 1.0, final], [0.3, 0.2, 0.1], [-1, -1, -1.0], wall=1.0)
+    report.write_report(tmp_path)
+    markdown = (tmp_path / report.REPORT_FILE).read_text()
+    damaged = markdown.split("## Incomplete or damaged runs", 1)[1]
+    assert "seed_1" in damaged and ("mean_return infinite" in damaged or "mean_return missing (NaN)" in damaged)
+    assert "1 finished run(s)" in markdown

@@ -2,13 +2,14 @@
 
 import json
 import math
+import re
 
 import pandas as pd
 import pytest
 from conftest import write_run_folder
 
 from sb3_meso.experiments import report
-from sb3_meso.experiments.claims import seed_measures, steps_to_threshold
+from sb3_meso.experiments.claims import CLAIMS, seed_measures, steps_to_threshold
 from sb3_meso.experiments.runs import load_runs, stage_text
 from sb3_meso.experiments.store import RUN_FILE
 
@@ -22,10 +23,14 @@ def few_reps(monkeypatch):
     monkeypatch.setattr(report.aggregate, "AGGREGATE_REPS", 100)
 
 
-def write_paused_run(root, algo: str, seed: int, returns: list[float], status: str = "paused"):
-    """A run of ``BUDGET`` steps with one evaluation every 100 steps (``returns``), paused at its last one."""
+def write_paused_run(root, algo: str, seed: int, returns: list[float], status: str = "paused", **recorded):
+    """
+    A run of ``BUDGET`` steps with one evaluation every 100 steps (``returns``), paused at its last one; ``recorded``:
+    more ``run.json`` keys.
+    """
     reached = 100 * (len(returns) - 1)
     info = {"algo": algo, "env_id": ENV, "seed": seed, "status": status, "wall_time_s": 1.0, "n_timesteps": BUDGET}
+    info.update(recorded)
     info.update(eval_freq=100, gradient_steps=reached, trained_steps=reached)
     if status == "paused":
         info["paused_at"] = reached
@@ -66,7 +71,7 @@ def test_at_a_stage_every_run_is_read_at_that_step(staged_grid, tmp_path):
     # The final return at step 400: meso 40..44 (mean 42), sac 20 for every seed
     assert table_row(markdown, "meso")[1:4] == ["5", "400", "42.0"]
     assert table_row(markdown, "sac")[1:4] == ["5", "400", "20.0"]
-    task, _, verdict, *_ = claim_cell(markdown, "return at least the baseline's (Fig. 4)")
+    task, _, _, verdict, *_ = claim_cell(markdown, CLAIMS[0].text)
     assert task == f"{ENV} (at 400 of 1000 steps (40% of each run's schedule))" and verdict == "**holds**"
     summary = pd.read_csv(tmp_path / report.SUMMARY_FILE)
     assert summary["timesteps"].tolist() == [400, 400]
@@ -128,15 +133,16 @@ def test_a_threshold_claim_with_censored_runs(staged_grid, tmp_path):
     report.main([str(staged_grid), "--output-dir", str(tmp_path), "--at", "400", "--threshold", f"{ENV}=30", f"{ENV}=2500"])
     markdown = (tmp_path / report.REPORT_FILE).read_text()
     # meso reaches 30 at step 300 (30 + seed); sac's returns by step 400 stay at 20 or below: censored at 500
-    _, _, verdict, _, numbers, _ = claim_cell(markdown, "steps to a return of 30 fewer")
+    _, _, _, verdict, _, numbers, _, _ = claim_cell(markdown, "steps to a return of 30 fewer")
     assert verdict == "**holds**"
     assert numbers.startswith("300 [300, 300] vs 500 [500, 500] (5 vs 5 seeds)")
     assert numbers.endswith("not reached by 0 of 5 vs 5 of 5 seeds (counted at their next evaluation)")
     # Neither reaches 2500: both censored at 500, the same values
-    _, _, verdict, _, numbers, _ = claim_cell(markdown, "steps to a return of 2500 fewer")
+    _, _, _, verdict, _, numbers, _, _ = claim_cell(markdown, "steps to a return of 2500 fewer")
     assert verdict == "**inconclusive**" and "not reached by 5 of 5 vs 5 of 5 seeds" in numbers
-    # Both threshold cells are in Holm's family with the six other claims
-    assert "**8 per-task cells are judged**" in markdown
+    # Both threshold cells are in Holm's family with the five other claims measured here (Q spikiness needs
+    # evaluations after the warm-up)
+    assert "**7 cells are in Holm's family.**" in markdown
 
 
 def test_a_censored_run_ranks_after_one_that_reached_the_threshold_at_its_last_evaluation():
@@ -200,3 +206,80 @@ def test_a_staged_run_s_wall_time_is_the_sum_of_its_stages_and_the_machines_are_
     # (30 + 50 + 31 + 50) / 2 = 80.5 s a run, not run.json's 1 s of the last attempt
     assert pd.read_csv(tmp_path / report.SUMMARY_FILE)["wall_time_s"].tolist() == [80.5]
     assert "Machines (each run's stages, from `run.json`): AMD EPYC (2 stages); Intel Xeon (2 stages)." in markdown
+
+
+# --- the analysis plan (plan.yml) -----------------------------------------------------------------------------
+
+PLAN = """\
+fixed_at: "2026-12-01T00:00:00+00:00"
+pairs: ["meso:sac"]
+claims: [final_return, steps_to_30]
+thresholds: {Hopper-v5: [30]}
+tests: [welch, permutation]
+multiplicity: holm
+alpha: 0.05
+"""
+
+
+def planned_grid(root, started_at: str):
+    for seed in range(5):
+        write_paused_run(root, "meso", seed, [0, 10, 20, 30 + seed, 40 + seed], started_at=started_at)
+        write_paused_run(root, "sac", seed, [0, 5, 10, 15, 20 + seed], started_at=started_at)
+    (root / "plan.yml").write_text(PLAN)
+    return root
+
+
+def test_a_plan_fixed_before_the_runs_names_the_cells_holm_covers(tmp_path):
+    results = planned_grid(tmp_path / "results", started_at="2026-12-02T10:00:00+00:00")
+    # No --claims and no --threshold: the plan's pair and threshold are the report's
+    report.main([str(results), "--output-dir", str(tmp_path)])
+    markdown = (tmp_path / report.REPORT_FILE).read_text()
+    assert "**Analysis plan**: `plan.yml`, fixed at 2026-12-01T00:00:00+00:00" in markdown
+    assert "**2 cells are in Holm's family.**" in markdown
+    claims = pd.read_csv(tmp_path / report.CLAIMS_FILE)
+    per_task = claims[~claims["task"].str.startswith("across")].set_index("measure")
+    assert per_task.loc["final_return", "plan"] == "planned" and per_task.loc["steps_to_30", "plan"] == "planned"
+    assert (per_task.drop(["final_return", "steps_to_30"])["plan"] == "exploratory").all()
+    # meso 40..44 vs sac 20..24: both tests separate, and the Welch p survives Holm over the 2 planned cells
+    assert per_task.loc["final_return", "verdict"] == "holds" and per_task.loc["final_return", "holm"] == "holds"
+    assert per_task.loc["final_return", "permutation_p"] == pytest.approx(2 / 252)
+    # an exploratory cell gets its plain verdict and no Holm verdict
+    assert per_task.loc["action_smoothness", "holm"] == "-"
+    # A claim the command line adds is exploratory too: the plan's cells stay the family
+    report.main([str(results), "--output-dir", str(tmp_path), "--claims", "meso:sac", "sac:meso"])
+    claims = pd.read_csv(tmp_path / report.CLAIMS_FILE)
+    assert set(claims.loc[claims["algo"] == "sac", "plan"]) == {"exploratory", "outside the family"}
+    assert "**2 cells are in Holm's family.**" in (tmp_path / report.REPORT_FILE).read_text()
+
+
+def test_a_plan_fixed_after_the_first_run_started_is_not_followed(tmp_path):
+    results = planned_grid(tmp_path / "results", started_at="2026-11-30T10:00:00+00:00")
+    report.main([str(results), "--output-dir", str(tmp_path)])
+    markdown = (tmp_path / report.REPORT_FILE).read_text()
+    assert (
+        "**No analysis plan** (plan.yml was fixed at 2026-12-01T00:00:00+00:00, after the first run started "
+        "(2026-11-30T10:00:00+00:00)): every verdict below is **exploratory**"
+    ) in markdown
+    claims = pd.read_csv(tmp_path / report.CLAIMS_FILE)
+    assert "planned" not in set(claims["plan"])
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (("tests: [welch, permutation]", "tests: [mann-whitney]"), "sb3-meso report runs ['welch', 'permutation']"),
+        (("multiplicity: holm", "multiplicity: bonferroni"), "corrects with 'holm'"),
+        (("alpha: 0.05", "alpha: 0.01"), "tests at 0.05"),
+        (("steps_to_30]", "steps_to_40]"), "claim(s) steps_to_40 unknown"),
+        (("+00:00", ""), "has no time zone"),
+        (("alpha: 0.05", "alpha: 0.05\nseeds: 5"), "unknown key(s) seeds"),
+        (('pairs: ["meso:sac"]', "pairs: [meso]"), "pair 'meso' is not ALGO:BASELINE"),
+    ],
+)
+def test_a_plan_the_report_cannot_follow_is_refused(tmp_path, change, message):
+    results = planned_grid(tmp_path / "results", started_at="2026-12-02T10:00:00+00:00")
+    plan = results / "plan.yml"
+    plan.write_text(plan.read_text().replace(*change))
+    with pytest.raises(SystemExit, match=re.escape(message)):
+        report.main([str(results), "--output-dir", str(tmp_path)])
+    assert not (tmp_path / report.REPORT_FILE).exists()

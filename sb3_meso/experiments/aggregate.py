@@ -31,10 +31,15 @@ from types import ModuleType
 import numpy as np
 import pandas as pd
 
+from sb3_meso.experiments.reference_scores import REFERENCE_SCORES
+
 AGGREGATE_MIN_SEEDS = 5
 # rliable's own choice for the probability of improvement and performance profiles; one number for every estimate
 AGGREGATE_REPS = 2000
 AGGREGATE_SEED = 0
+# A verdict across tasks must come out the same under each of these bootstrap seeds: the probability of improvement
+# of 5 seeds a side sits on a lattice (1/25 per task), so a CI's end can fall on 0.5 under one seed and not another
+VERDICT_SEEDS = (0, 1, 2, 3, 4)
 AGGREGATE_CONFIDENCE = 0.95
 HOLM_ALPHA = 0.05
 PROFILE_THRESHOLDS = 101
@@ -96,7 +101,13 @@ class Estimate:
         return not math.isnan(self.low)
 
 
-def probability_of_improvement(scores_a: np.ndarray, scores_b: np.ndarray, with_ci: bool = True) -> Estimate:
+def probability_of_improvement(
+    scores_a: np.ndarray,
+    scores_b: np.ndarray,
+    with_ci: bool = True,
+    seed: int = AGGREGATE_SEED,
+    confidence: float = AGGREGATE_CONFIDENCE,
+) -> Estimate:
     """
     ``P(A > B)`` averaged over tasks, with its stratified-bootstrap CI (the runs of A and of B resampled independently
     within each task).
@@ -104,17 +115,19 @@ def probability_of_improvement(scores_a: np.ndarray, scores_b: np.ndarray, with_
     :param scores_a: A's scores, runs x tasks
     :param scores_b: B's scores, runs x tasks (the same tasks, in the same order; any number of runs)
     :param with_ci: whether to bootstrap the CI
+    :param seed: the bootstrap's seed
+    :param confidence: the CI's level
     :return: the estimate
     """
     library, metrics, _ = rliable_modules()
     if not with_ci:
         return Estimate(float(metrics.probability_of_improvement(scores_a, scores_b)))
-    with _seeded_global_rng(AGGREGATE_SEED):
+    with _seeded_global_rng(seed):
         point, interval = library.get_interval_estimates(
             {"pair": [scores_a, scores_b]},
             metrics.probability_of_improvement,
             reps=AGGREGATE_REPS,
-            confidence_interval_size=AGGREGATE_CONFIDENCE,
+            confidence_interval_size=confidence,
         )
     low, high = np.ravel(interval["pair"])
     return Estimate(float(point["pair"]), float(low), float(high))
@@ -227,51 +240,37 @@ def holm_rejections(p_values: Sequence[float], alpha: float = HOLM_ALPHA) -> lis
 @dataclass(frozen=True)
 class TaskScale:
     """
-    How one task's returns are normalised: ``(return - zero) / (one - zero)``.
+    How one task's returns are normalised: ``(return - zero) / (one - zero)``, on fixed anchors
+    (:data:`~sb3_meso.experiments.reference_scores.REFERENCE_SCORES`), the same whatever algorithms a grid holds.
 
-    :param zero: the untrained policy's return: the mean return of the step-0 evaluation over the task's runs
-    :param zero_runs: how many runs that mean is over
-    :param one: the reference: the best mean final return (over seeds) of any algorithm on the task
-    :param one_algo: the algorithm that has it
+    :param zero: the random policy's return
+    :param one: the reference score
+    :param source: where the reference comes from
     """
 
     zero: float
-    zero_runs: int
     one: float
-    one_algo: str
+    source: str
 
     def normalise(self, returns: np.ndarray | float) -> np.ndarray | float:
-        """:return: ``returns`` on this task's scale (0: the untrained policy, 1: the reference)"""
+        """:return: ``returns`` on this task's scale (0: the random policy, 1: the reference)"""
         return (returns - self.zero) / (self.one - self.zero)
 
 
-def task_scales(
-    step0_returns: Mapping[str, Sequence[float]], final_returns: Mapping[tuple[str, str], Sequence[float]]
-) -> dict[str, TaskScale | str]:
+def task_scales(tasks: Sequence[str]) -> dict[str, TaskScale | str]:
     """
-    Each task's normalisation (:class:`TaskScale`), or why it has none.
+    Each task's normalisation (:class:`TaskScale`), or why it has none (no entry in the table of reference scores).
 
-    :param step0_returns: per task, the return of each run's evaluation at step 0 (every run of the task)
-    :param final_returns: per ``(task, algorithm)``, the final return of each of its runs
-    :return: per task (every task of either mapping), its scale or the reason it has none
+    :param tasks: the tasks
+    :return: per task, its scale or the reason it has none
     """
-    tasks = sorted({*step0_returns, *(task for task, _ in final_returns)})
     scales: dict[str, TaskScale | str] = {}
     for task in tasks:
-        zeros = [x for x in step0_returns.get(task, ()) if math.isfinite(x)]
-        means = {algo: float(np.mean(v)) for (t, algo), v in final_returns.items() if t == task and len(v)}
-        if not zeros:
-            scales[task] = "no run evaluated the untrained policy (no evaluation at step 0)"
-            continue
-        if not means:
-            scales[task] = "no final returns"
-            continue
-        best = max(means, key=lambda algo: (means[algo], algo))
-        zero = float(np.mean(zeros))
-        if not means[best] > zero:
-            scales[task] = f"no algorithm's mean final return ({means[best]:.4g}) is above the untrained policy's ({zero:.4g})"
-            continue
-        scales[task] = TaskScale(zero=zero, zero_runs=len(zeros), one=means[best], one_algo=best)
+        score = REFERENCE_SCORES.get(task)
+        if score is None:
+            scales[task] = "no reference score for it in sb3_meso/experiments/reference_scores.py"
+        else:
+            scales[task] = TaskScale(zero=score.random, one=score.reference, source=score.source)
     return scales
 
 
@@ -316,16 +315,20 @@ def compare(
     tasks: Sequence[str],
     names: tuple[str, str],
     higher: bool = True,
+    family_size: int = 1,
 ) -> Comparison:
     """
     The probability that A does better than B across ``tasks`` (``P(A > B)``, or ``P(A < B)`` when lower is better),
-    with its CI and verdict.
+    with its 95% CI, and its verdict: from the CI at the Bonferroni level ``1 - 0.05 / family_size`` (the report's
+    rows across tasks together), which must give the same verdict under every seed of ``VERDICT_SEEDS``, or the row is
+    inconclusive and says so.
 
     :param values_a: A's values per task, one per run
     :param values_b: B's values per task, one per run
     :param tasks: every task the comparison must cover
     :param names: the names of A and B
     :param higher: whether higher values are better
+    :param family_size: how many rows across tasks the report judges (Bonferroni's correction over them)
     :return: the comparison
     """
     label = f"P({names[0]} {'>' if higher else '<'} {names[1]})"
@@ -351,9 +354,23 @@ def compare(
             estimate,
         )
     estimate = probability_of_improvement(sign * a, sign * b)
+    level = 1 - (1 - AGGREGATE_CONFIDENCE) / family_size
+    verdicts = [
+        aggregate_verdict(corrected.low, corrected.high)
+        for seed in VERDICT_SEEDS
+        for corrected in [probability_of_improvement(sign * a, sign * b, seed=seed, confidence=level)]
+    ]
+    verdict = verdicts[0] if len(set(verdicts)) == 1 else "inconclusive"
+    counts = ", ".join(f"{v} under {verdicts.count(v)}" for v in sorted(set(verdicts)))
+    stability = f"; verdict at the {level:.2%} level (Bonferroni over {family_size} rows), the same under bootstrap seeds "
+    stability += (
+        f"{VERDICT_SEEDS[0]}-{VERDICT_SEEDS[-1]}"
+        if len(set(verdicts)) == 1
+        else f"{VERDICT_SEEDS[0]}-{VERDICT_SEEDS[-1]}: no ({counts})"
+    )
     return Comparison(
-        aggregate_verdict(estimate.low, estimate.high),
-        f"{label} = {estimate.point:.3f} [{estimate.low:.3f}, {estimate.high:.3f}] ({seeds})",
+        verdict,
+        f"{label} = {estimate.point:.3f} [{estimate.low:.3f}, {estimate.high:.3f}] ({seeds}{stability})",
         estimate,
     )
 

@@ -19,6 +19,14 @@ import yaml
 VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 
+# The longest name of one folder on the file systems the runs write to (ext4, xfs, tmpfs: 255 bytes)
+MAX_NAME_BYTES = 255
+
+
+# The largest seed numpy's and gymnasium's seeding take
+MAX_SEED = 2**32 - 1
+
+
 class GridError(ValueError):
     """A grid argument that cannot be used, or a grid that a results folder refuses."""
 
@@ -111,6 +119,9 @@ def parse_algo_seeds(values: Sequence[str] | None, algos: Sequence[str], seeds: 
             raise GridError(f"{option}: {algo} is given seed {', '.join(map(str, twice))} more than once")
         if negative := [seed for seed in algo_seeds if seed < 0]:
             raise GridError(f"{option}: {algo} is given the negative seed {', '.join(map(str, negative))}")
+        # numpy and gymnasium take seeds below 2**32; a larger one would fail inside the run, after its folder exists
+        if too_large := [seed for seed in algo_seeds if seed > MAX_SEED]:
+            raise GridError(f"{option}: {algo} is given the seed {', '.join(map(str, too_large))}, above {MAX_SEED}")
     return result
 
 
@@ -192,10 +203,34 @@ def _parse_override(override: str, option: str, item: str) -> dict[str, Any] | s
     if missing:
         return f"{option}: {item!r} is not {form} (no {missing})"
     try:
-        return {key: yaml.safe_load(value)}
+        parsed = yaml.safe_load(value)
     except yaml.YAMLError as error:
         first_line = str(error).splitlines()[0]
         return f"{option}: the value of {item!r} is not valid YAML ({first_line})"
+    if isinstance(parsed, str) and (number := _as_number(parsed)) is not None:
+        # YAML 1.1, which the zoo's files are read with, takes 1e2 or 3e-4 (no dot, or no exponent sign) as text
+        return (
+            f"{option}: the value {value!r} of {item!r} reads as the text {parsed!r}, not a number (YAML 1.1 needs "
+            f"a dot and a signed exponent): write {_yaml_number(number)}"
+        )
+    return {key: parsed}
+
+
+def _as_number(text: str) -> float | None:
+    """``text`` as a finite float, if Python reads it as one (``1e2``, ``3E-4``), else None."""
+    try:
+        number = float(text)
+    except ValueError:
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _yaml_number(number: float) -> str:
+    """``number`` written so that YAML 1.1 reads it as a number: an integer as such, else with a dot and sign."""
+    if number == int(number) and abs(number) < 1e15:
+        return str(int(number))
+    text = repr(number)
+    return text if "e" not in text else f"{number:.6e}"
 
 
 def parse_variants(
@@ -223,6 +258,11 @@ def parse_variants(
             message = (
                 f"--variant: the name {name!r} is not a folder name: letters, digits and _ . - only, starting "
                 "with a letter or digit"
+            )
+        elif len(name.encode()) > MAX_NAME_BYTES:
+            message = (
+                f"--variant: the name {name[:40]!r}... is {len(name.encode())} bytes long, longer than a folder name "
+                f"may be ({MAX_NAME_BYTES}): give a shorter name"
             )
         elif name.lower() in map(str.lower, algos):
             message = f"--variant: the name {name!r} is one of --algos {list(algos)}: give the variant its own name"

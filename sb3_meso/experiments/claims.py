@@ -1,22 +1,36 @@
 """
-The paper's claims, judged per task and across tasks: each claim's measure per run, the verdict of one cell, the
-claims tables and their Holm correction.
+The paper's claims, judged per task and across tasks: each claim's measure per run, the tests and verdict of one
+cell, the claims tables, and Holm's correction over the cells an analysis plan names (or, without a plan, over every
+cell, all of them exploratory).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from sb3_meso.experiments import aggregate
-from sb3_meso.experiments.runs import stage_text
-from sb3_meso.experiments.statistics import N_RESAMPLES, bootstrap_ci, overlap_p_value
+from sb3_meso.experiments.plan import AnalysisPlan
+from sb3_meso.experiments.runs import FINAL_WINDOW, control_per_step, final_window, stage_text
+from sb3_meso.experiments.statistics import (
+    MIN_SEEDS_FOR_CI,
+    TEST_ALPHA,
+    CellTests,
+    cell_tests,
+    cell_verdict,
+)
 from sb3_meso.experiments.tables import spread_text
+
+# Q spikiness leaves out the evaluations at or before learning_starts and this many after it: the jump from the
+# untrained critic to the first fitted one is warm-up, not the instability Fig. 7 shows
+Q_WARMUP_EVALUATIONS = 2
 
 
 @dataclass(frozen=True)
@@ -35,27 +49,32 @@ class Claim:
 
 
 CLAIMS = (
-    Claim("return at least the baseline's (Fig. 4)", "final_return", higher=True),
+    Claim(
+        f"return at least the baseline's (Fig. 4: mean over the evaluations of the last {FINAL_WINDOW:.0%} of the steps)",
+        "final_return",
+        higher=True,
+    ),
     Claim("consecutive actions smoother (Fig. 5: lower mean abs(a_t - a_(t-1)))", "action_smoothness", higher=False),
-    Claim("control cost lower (Table II: `reward_ctrl` closer to 0)", "ctrl_reward", higher=True),
+    Claim("control cost lower (Table II: episode sum of `reward_ctrl` closer to 0)", "ctrl_reward", higher=True),
+    Claim("control cost per step lower (`reward_ctrl` per step closer to 0)", "ctrl_per_step", higher=True),
     Claim("policy std above the baseline's (Fig. 6)", "policy_std", higher=True),
     Claim(
-        "Q estimates less spiky (Fig. 7: lower std of the changes of Qmin between evaluations)", "q_spikiness", higher=False
-    ),
-    Claim(
-        "Q estimates less spiky relative to their level (Fig. 7: the same std over the mean abs(Qmin) of the evaluations)",
+        "Q estimates less spiky (Fig. 7: std of the changes of Qmin between evaluations over their mean abs(Qmin), "
+        f"warm-up left out: up to {Q_WARMUP_EVALUATIONS} evaluations after learning_starts)",
         "q_spikiness_relative",
         higher=False,
     ),
 )
 
 
-CLAIM_MIN_SEEDS = 5
-
-
 def threshold_claim(threshold: float) -> Claim:
     """The claim that A reaches a mean evaluation return of ``threshold`` in fewer steps than B (the paper's Humanoid)."""
     return Claim(f"steps to a return of {threshold:g} fewer", f"steps_to_{threshold:g}", higher=False)
+
+
+def claim_names(thresholds: Sequence[float] = ()) -> list[str]:
+    """The measure names a plan may list: every claim's, and ``steps_to_T`` for each threshold ``T``."""
+    return [claim.measure for claim in CLAIMS] + [threshold_claim(t).measure for t in thresholds]
 
 
 def steps_to_threshold(run: dict[str, Any], threshold: float) -> tuple[float, bool]:
@@ -76,57 +95,56 @@ def steps_to_threshold(run: dict[str, Any], threshold: float) -> tuple[float, bo
     return float(timesteps.iloc[-1] + interval), True
 
 
-def seed_measures(run: dict[str, Any], thresholds: Sequence[float] = ()) -> dict[str, float]:
+def _learning_starts(run: dict[str, Any]) -> int:
+    hyperparams = run.get("hyperparams")
+    value = hyperparams.get("learning_starts", 0) if isinstance(hyperparams, dict) else 0
+    return int(value) if isinstance(value, int | float) and not isinstance(value, bool) else 0
+
+
+def q_spikiness(run: dict[str, Any]) -> tuple[float, float]:
     """
-    One run's value of each claim's measure: the last evaluation's return, action smoothness, control reward and
-    policy std, and the Q spikiness, the standard deviation of the changes of the replay batch's mean ``Qmin``
-    from one evaluation to the next over training (a spike is a large jump; a steady rise is not), absolute and
-    relative to the Q level (divided by the mean ``|Qmin|`` over the same evaluations: a swing of 10 is large at a Q
-    of 20 and small at a Q of 2000); and the steps to each return threshold given (:func:`steps_to_threshold`).
+    The Q spikiness of a run (Fig. 7): the standard deviation of the changes of the replay batch's mean ``Qmin`` from
+    one evaluation to the next (a spike is a large jump; a steady rise is not), over the evaluations after the
+    warm-up (those at or before ``learning_starts`` and the ``Q_WARMUP_EVALUATIONS`` after it are left out); and the
+    same divided by the mean ``|Qmin|`` over those evaluations (a swing of 10 is large at a Q of 20 and small at 2000).
+
+    :return: absolute and relative; NaN with fewer than 3 evaluations left, relative NaN at a mean level of 0
     """
     evaluations = run["evaluations"]
-    final = evaluations.iloc[-1]
-    q_values = evaluations["q_min_mean"].dropna().to_numpy(dtype=np.float64)
+    after = evaluations[evaluations["timesteps"] > _learning_starts(run)].iloc[Q_WARMUP_EVALUATIONS:]
+    q_values = after["q_min_mean"].dropna().to_numpy(dtype=np.float64)
     q_changes = np.diff(q_values)
     spikiness = float(np.std(q_changes)) if len(q_changes) >= 2 else math.nan
     q_level = float(np.mean(np.abs(q_values))) if len(q_values) else math.nan
+    return spikiness, spikiness / q_level if q_level > 0 else math.nan
+
+
+def seed_measures(run: dict[str, Any], thresholds: Sequence[float] = ()) -> dict[str, float]:
+    """
+    One run's value of each claim's measure: the return over its final window (:func:`final_window`) and at its last
+    evaluation alone (``final_return_last``); the last evaluation's action smoothness, control reward (the episode
+    sum) and control reward per step (the episode sum over the mean episode length), and policy std; the Q spikiness
+    (:func:`q_spikiness`); and the steps to each return threshold given (:func:`steps_to_threshold`).
+    """
+    final = run["evaluations"].iloc[-1]
+    _, relative = q_spikiness(run)
     return {
-        "final_return": float(final["mean_return"]),
+        "final_return": float(final_window(run)["mean_return"].mean()),
+        "final_return_last": float(final["mean_return"]),
         "action_smoothness": float(final["action_smoothness"]),
         "ctrl_reward": float(final["ctrl_reward"]),
+        "ctrl_per_step": control_per_step(final),
         "policy_std": float(final["policy_std"]),
-        "q_spikiness": spikiness,
-        "q_spikiness_relative": spikiness / q_level if q_level > 0 else math.nan,
+        "q_spikiness_relative": relative,
         **{threshold_claim(t).measure: steps_to_threshold(run, t)[0] for t in thresholds},
     }
 
 
-def claim_verdict(values_a: Sequence[float], values_b: Sequence[float], higher: bool) -> tuple[str, str]:
-    """
-    ``holds`` (95% bootstrap CIs over seeds separate in the claimed direction), ``contradicted`` (they separate the
-    other way) or ``inconclusive`` (they overlap); ``too few seeds for a verdict`` below ``CLAIM_MIN_SEEDS`` seeds
-    on either side (that side's numbers then show its range, not a CI), ``n/a`` when a measure is missing.
-
-    :return: the verdict and the numbers behind it
-    """
-    a = [v for v in values_a if not math.isnan(v)]
-    b = [v for v in values_b if not math.isnan(v)]
-    if not a or not b:
-        return "n/a", "not measured"
-    numbers = (
-        f"{np.mean(a):.4g} {spread_text(a, '.4g')} vs {np.mean(b):.4g} {spread_text(b, '.4g')} ({len(a)} vs {len(b)} seeds)"
-    )
-    if min(len(a), len(b)) < CLAIM_MIN_SEEDS:
-        return "too few seeds for a verdict", numbers
-    (low_a, high_a), (low_b, high_b) = bootstrap_ci(a), bootstrap_ci(b)
-    if low_a > high_b:
-        return ("holds" if higher else "contradicted"), numbers
-    if high_a < low_b:
-        return ("contradicted" if higher else "holds"), numbers
-    return "inconclusive", numbers
-
-
 JUDGED = ("holds", "contradicted", "inconclusive")
+
+
+# comparison(algo, baseline, claim): the claim's probability of improvement across a report's tasks, judged
+ComparisonOf = Callable[[str, str, Claim], aggregate.Comparison]
 
 
 @dataclass
@@ -138,7 +156,9 @@ class ClaimRow:
     :param claim: the claim
     :param verdict: the plain verdict
     :param numbers: the numbers behind it, or why there are none
-    :param p_value: a per-task cell's :func:`overlap_p_value` (NaN for a cell without a verdict and for aggregates)
+    :param tests: a judged per-task cell's tests (None for a cell without a verdict and for aggregates)
+    :param planned: whether the analysis plan names the cell (False: exploratory)
+    :param in_family: whether Holm's correction covers it (the planned cells; without a plan, every judged cell)
     :param holm: the Holm-corrected verdict, filled in once the whole family is known
     """
 
@@ -146,21 +166,44 @@ class ClaimRow:
     claim: Claim
     verdict: str
     numbers: str
-    p_value: float = math.nan
+    tests: CellTests | None = None
+    planned: bool = False
+    in_family: bool = False
     holm: str = "-"
 
-    @property
-    def judged(self) -> bool:
-        """Whether the row is one of the per-task cells with a verdict, which Holm's correction covers."""
-        return not math.isnan(self.p_value)
+
+def claim_verdict(
+    values_a: Sequence[float], values_b: Sequence[float], higher: bool, paired: bool = False
+) -> tuple[str, str, CellTests | None]:
+    """
+    The verdict of one cell (:func:`~sb3_meso.experiments.statistics.cell_verdict`: Welch's test and the exact
+    permutation test both at p < 0.05 in the claimed direction); ``too few seeds for a verdict`` below
+    ``MIN_SEEDS_FOR_CI`` seeds on either side (the numbers then show each side's range), ``n/a`` when a measure is
+    missing.
+
+    :param paired: whether both lists are the same seeds in the same order (the paired test is then shown too)
+    :return: the verdict, the numbers behind it, and the cell's tests (None without a verdict)
+    """
+    a = [v for v in values_a if not math.isnan(v)]
+    b = [v for v in values_b if not math.isnan(v)]
+    if not a or not b:
+        return "n/a", "not measured", None
+    numbers = (
+        f"{np.mean(a):.4g} {spread_text(a, '.4g')} vs {np.mean(b):.4g} {spread_text(b, '.4g')} ({len(a)} vs {len(b)} seeds)"
+    )
+    if min(len(a), len(b)) < MIN_SEEDS_FOR_CI:
+        return "too few seeds for a verdict", numbers, None
+    tests = cell_tests(a, b, paired=paired and len(a) == len(values_a) and len(b) == len(values_b))
+    return cell_verdict(tests, higher), numbers, tests
 
 
 def claim_rows(
     runs: Sequence[dict[str, Any]],
     algo: str,
     baseline: str,
-    comparison: Any,
+    comparison: ComparisonOf,
     thresholds: Sequence[tuple[str, float]] = (),
+    plan: AnalysisPlan | None = None,
 ) -> tuple[list[ClaimRow], list[ClaimRow]]:
     """
     The claims of ``algo`` against ``baseline``: one row per task and claim, and one per claim across tasks.
@@ -170,6 +213,8 @@ def claim_rows(
         across every task of ``runs``
     :param thresholds: ``(env, return)`` pairs: on that task, also the claim that ``algo`` reaches the return in
         fewer steps (:func:`steps_to_threshold`; per task only)
+    :param plan: the analysis plan (the cells it names are planned, the others exploratory); None: no plan, every
+        cell exploratory and every judged cell in Holm's family
     :return: the per-task rows and the aggregate rows
     """
     rows = []
@@ -186,6 +231,8 @@ def claim_rows(
                 ClaimRow(env, Claim("(all)", "", True), "n/a", f"no finished runs of {algo if not group[algo] else baseline}")
             )
             continue
+        # The runs of both sides share seeds (and so their evaluation seeds): the paired test applies
+        paired = [r["seed"] for r in cells[algo]] == [r["seed"] for r in cells[baseline]]
         pair_runs = [*cells[algo], *cells[baseline]]
         stage = stage_text(pair_runs)
         steps = stage or f"{max(int(r['evaluations']['timesteps'].iloc[-1]) for r in pair_runs)} steps"
@@ -193,17 +240,19 @@ def claim_rows(
         judged += [(threshold_claim(t), t) for t in env_thresholds]
         for claim, threshold in judged:
             values = {name: [m[claim.measure] for m in measures] for name, measures in group.items()}
-            verdict, numbers = claim_verdict(values[algo], values[baseline], claim.higher)
+            verdict, numbers, tests = claim_verdict(values[algo], values[baseline], claim.higher, paired)
+            if claim.measure == "final_return":
+                last = {name: np.mean([m["final_return_last"] for m in measures]) for name, measures in group.items()}
+                numbers += f"; last evaluation alone: {last[algo]:.4g} vs {last[baseline]:.4g}"
             if threshold is not None:
                 censored = {name: sum(steps_to_threshold(r, threshold)[1] for r in cell) for name, cell in cells.items()}
                 numbers += (
                     f"; not reached by {censored[algo]} of {len(cells[algo])} vs {censored[baseline]} of "
                     f"{len(cells[baseline])} seeds (counted at their next evaluation)"
                 )
-            p_value = math.nan
-            if verdict in JUDGED:
-                p_value = overlap_p_value(*([v for v in values[name] if not math.isnan(v)] for name in (algo, baseline)))
-            rows.append(ClaimRow(f"{env} ({steps})", claim, verdict, numbers, p_value))
+            planned = plan is not None and plan.names((algo, baseline), claim.measure)
+            in_family = tests is not None and (planned or plan is None)
+            rows.append(ClaimRow(f"{env} ({steps})", claim, verdict, numbers, tests, planned, in_family))
     totals = [
         ClaimRow(f"across {len(envs)} task{'s' * (len(envs) > 1)}", claim, result.verdict, result.text)
         for claim in CLAIMS
@@ -213,10 +262,22 @@ def claim_rows(
 
 
 def p_value_text(p_value: float) -> str:
-    """A p-value for the table (below the bootstrap's resolution, ``1 / N_RESAMPLES``, as a bound)."""
+    """A p-value for the table."""
     if math.isnan(p_value):
         return "-"
-    return f"< {1 / N_RESAMPLES:g}" if p_value < 1 / N_RESAMPLES else f"{p_value:.2g}"
+    return "< 0.0001" if p_value < 1e-4 else f"{p_value:.2g}"
+
+
+def tests_text(tests: CellTests | None) -> tuple[str, str]:
+    """A judged cell's difference column (its 95% Welch t-interval and detectable difference) and p column."""
+    if tests is None:
+        return "-", "-"
+    difference = f"{tests.difference:.4g} [{tests.low:.4g}, {tests.high:.4g}]; detectable: {tests.detectable:.3g}"
+    exact = "exact" if tests.permutation_exact else "random splits"
+    p_values = f"{p_value_text(tests.welch_p)} / {p_value_text(tests.permutation_p)} ({exact})"
+    if not math.isnan(tests.paired_p):
+        p_values += f"; paired t: {p_value_text(tests.paired_p)}"
+    return difference, p_values
 
 
 def claims_table(rows: Sequence[ClaimRow], totals: Sequence[ClaimRow], algo: str, baseline: str) -> list[str]:
@@ -224,22 +285,30 @@ def claims_table(rows: Sequence[ClaimRow], totals: Sequence[ClaimRow], algo: str
     lines = [
         f"### {algo} vs {baseline}",
         "",
-        f"| task | claim | verdict | Holm-corrected verdict | mean [95% CI] (range below {CLAIM_MIN_SEEDS} seeds), {algo} vs "
-        f"{baseline}; across tasks: probability of improvement [95% CI] | p |",
-        "| --- | --- | --- | --- | --- | ---: |",
+        f"| task | claim | plan | verdict | Holm-corrected verdict | mean [95% t-interval] (range below {MIN_SEEDS_FOR_CI} "
+        f"seeds), {algo} vs {baseline}; across tasks: probability of improvement [95% CI] | difference [95% Welch "
+        "t-interval]; detectable at 80% power | p: Welch / permutation |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for row in [*rows, *totals]:
+    for row in rows:
+        difference, p_values = tests_text(row.tests)
+        label = "planned" if row.planned else "exploratory"
         lines.append(
-            f"| {row.task} | {row.claim.text} | **{row.verdict}** | {row.holm} | {row.numbers} | {p_value_text(row.p_value)} |"
+            f"| {row.task} | {row.claim.text} | {label} | **{row.verdict}** | {row.holm} | {row.numbers} | {difference} "
+            f"| {p_values} |"
         )
+    for row in totals:
+        lines.append(f"| {row.task} | {row.claim.text} | outside the family | **{row.verdict}** | - | {row.numbers} | - | - |")
     return [*lines, ""]
 
 
-def comparisons(runs: Sequence[dict[str, Any]]) -> Any:
+def comparisons(runs: Sequence[dict[str, Any]], family_size: int = 1) -> ComparisonOf:
     """
     ``comparison(algo, baseline, claim)``: the claim's probability of improvement across every task of ``runs``
     (:func:`~sb3_meso.experiments.aggregate.compare`), each computed once (the claims table and the table of pairs
     share the return's).
+
+    :param family_size: how many rows across tasks the report judges, for their Bonferroni correction
     """
     tasks = sorted({r["env_id"] for r in runs})
     measures: dict[tuple[str, str], list[dict[str, float]]] = defaultdict(list)
@@ -254,57 +323,140 @@ def comparisons(runs: Sequence[dict[str, Any]]) -> Any:
                 name: {task: [m[claim.measure] for m in measures.get((task, name), [])] for task in tasks}
                 for name in (algo, baseline)
             }
-            cache[key] = aggregate.compare(values[algo], values[baseline], tasks, (algo, baseline), claim.higher)
+            cache[key] = aggregate.compare(values[algo], values[baseline], tasks, (algo, baseline), claim.higher, family_size)
         return cache[key]
 
     return comparison
 
 
+def plan_text(plan: AnalysisPlan | None, plan_problem: str) -> str:
+    """The claims section's sentence on the analysis plan the verdicts follow."""
+    if plan is None:
+        return (
+            f"**No analysis plan** ({plan_problem}): every verdict below is **exploratory**, and Holm's correction "
+            "covers every judged cell."
+        )
+    pairs = ", ".join(f"{a} vs {b}" for a, b in plan.pairs)
+    return (
+        f"**Analysis plan**: `{plan.path.name}`, fixed at {plan.fixed_at.isoformat()}, before the first run started. "
+        f"It names the pairs {pairs} and the claims {', '.join(plan.claims)}; those cells are **planned** and form "
+        "Holm's family. Every other row is **exploratory**: shown with its verdict, outside the family."
+    )
+
+
 def claims_lines(
     runs: Sequence[dict[str, Any]],
     pairs: Sequence[tuple[str, str]],
-    comparison: Any,
+    comparison: ComparisonOf,
     thresholds: Sequence[tuple[str, float]] = (),
-) -> list[str]:
+    plan: AnalysisPlan | None = None,
+    plan_problem: str = "no plan.yml in the results folder",
+) -> tuple[list[str], pd.DataFrame]:
     """
-    The claims section: its rules, the number of cells it judges, and one table per pair with its Holm column.
+    The claims section: its rules, the analysis plan, the number of cells in Holm's family, and one table per pair.
 
     :param runs: the finished runs that trained
     :param pairs: ``(algo, baseline)`` pairs with runs
     :param comparison: as :func:`comparisons` returns it, for ``runs``
     :param thresholds: ``(env, return)`` pairs of the steps-to-threshold claims (see :func:`claim_rows`)
-    :return: the Markdown lines (without the lines for pairs that have no runs)
+    :param plan: the analysis plan, if the results folder has one fixed before its runs
+    :param plan_problem: without a plan, why (no file, or a file fixed after the runs started)
+    :return: the Markdown lines (without the lines for pairs that have no runs), and the table's rows as data
+        (:func:`claims_frame`)
     """
-    tables = [(algo, baseline, *claim_rows(runs, algo, baseline, comparison, thresholds)) for algo, baseline in pairs]
-    judged = [row for _, _, rows, _ in tables for row in rows if row.judged]
-    for row, rejected in zip(judged, aggregate.holm_rejections([row.p_value for row in judged]), strict=True):
+    tables = [(algo, baseline, *claim_rows(runs, algo, baseline, comparison, thresholds, plan)) for algo, baseline in pairs]
+    family = [(row, row.tests) for _, _, rows, _ in tables for row in rows if row.in_family and row.tests is not None]
+    rejections = aggregate.holm_rejections([tests.welch_p for _, tests in family], TEST_ALPHA)
+    for (row, _), rejected in zip(family, rejections, strict=True):
+        # A cell whose permutation test does not separate stays inconclusive whatever its Welch p
         row.holm = f"**{row.verdict}**" if rejected else "**inconclusive**"
-    alpha = aggregate.HOLM_ALPHA
     lines = [
         "## The paper's claims",
         "",
-        "Each claim per task: **holds** when the 95% bootstrap CIs over seeds separate in the claimed direction, "
-        f"**contradicted** when they separate the other way, **inconclusive** when they overlap; below "
-        f"{CLAIM_MIN_SEEDS} seeds per side the numbers (a range, not a CI) are shown with no verdict. Measured at the "
-        "last evaluation (Q spikiness: over all evaluations), at the steps shown, which may be far below the paper's "
-        "1M. Runs that did not train (0 gradient steps) are left out. Steps to a return threshold (where asked): "
-        "the first evaluation at or above it; a run that did not reach it counts at the evaluation after its last, "
-        "the earliest it could still reach it at, so it ranks after every run that did.",
+        "Each claim per task, on the per-seed values: Welch's two-sided t-test and the two-sided permutation test of "
+        "the difference of the means (exact: every split of the pooled seeds). **holds** when both give p < "
+        f"{TEST_ALPHA} and the mean difference is in the claimed direction, **contradicted** when both do the other "
+        f"way, **inconclusive** otherwise; below {MIN_SEEDS_FOR_CI} seeds per side the numbers (a range) are shown "
+        "with no verdict. Where both sides ran the same seeds (and so the same evaluation seeds), the paired t-test's "
+        "p is shown too; it is not part of the verdict. Return: the mean over the evaluations of the last "
+        f"{FINAL_WINDOW:.0%} of the steps read (the last evaluation alone beside it); the other measures at the last "
+        "evaluation, Q spikiness over the evaluations after the warm-up. Runs that did not train (0 gradient steps) "
+        "are left out. Steps to a return threshold: the first evaluation at or above it; a run that did not reach it "
+        "counts at the evaluation after its last, so it ranks after every run that did. At 5 seeds a side the exact "
+        "permutation test cannot go below p = 2/252 = 0.0079.",
         "",
-        f"**{len(judged)} per-task cells are judged** here (every pair together): if no claim were true, about "
-        f"{len(judged) * alpha:.1f} of them would still separate by chance at a 5% error rate per cell (fewer with "
-        "this rule: two disjoint 95% intervals are a stricter test than one test at 5%). The Holm-corrected "
-        f"verdict keeps a separation only if it survives Holm's step-down over all {len(judged)} cells at a "
-        f"family-wise {alpha:.0%}, on each cell's p: the smallest level at which its two bootstrap intervals are "
-        "disjoint (so p <= 0.05 exactly when the plain verdict separates).",
+        plan_text(plan, plan_problem),
+        "",
+        f"**{len(family)} cells are in Holm's family.** The Holm-corrected verdict keeps a separation only if the "
+        f"cell's Welch p survives Holm's step-down over all {len(family)} at a family-wise {TEST_ALPHA:.0%}. "
+        "Beside each judged cell: the mean difference with its 95% Welch t-interval, and the difference Welch's test "
+        "would detect with 80% power at the observed spread (an inconclusive cell could not have seen a smaller one). "
+        "Measured error rates and coverage of these rules at 5 seeds: `docs/statistics.md`.",
         "",
         "Across tasks, one row per claim measured on every task: the probability of improvement in the claimed "
-        "direction with its 95% stratified-bootstrap CI (see *Across tasks*); **holds** when the whole CI lies "
-        "above 0.5, **contradicted** when it lies below, **inconclusive** when it contains or touches 0.5; no verdict "
-        f"below {aggregate.AGGREGATE_MIN_SEEDS} seeds per task on a side or when a side misses a task. These rows are "
-        "outside the Holm family.",
+        "direction with its 95% stratified-bootstrap CI (see *Across tasks*). Its verdict comes from the CI at the "
+        "Bonferroni level over every row across tasks of the report (the rows named in it): **holds** when that CI "
+        "lies above 0.5, **contradicted** when it lies below, **inconclusive** when it contains or touches 0.5, or "
+        f"when the verdict is not the same under each of the bootstrap seeds {aggregate.VERDICT_SEEDS[0]}-"
+        f"{aggregate.VERDICT_SEEDS[-1]}; no verdict below {aggregate.AGGREGATE_MIN_SEEDS} seeds per task on a side or "
+        "when a side misses a task. These rows are outside Holm's family.",
         "",
     ]
     for algo, baseline, rows, totals in tables:
         lines += claims_table(rows, totals, algo, baseline)
-    return lines
+    return lines, claims_frame([(algo, baseline, row) for algo, baseline, rows, totals in tables for row in [*rows, *totals]])
+
+
+# The columns of claims.csv, in order
+CLAIMS_COLUMNS = (
+    "algo",
+    "baseline",
+    "task",
+    "measure",
+    "claim",
+    "plan",
+    "verdict",
+    "holm",
+    "numbers",
+    "difference",
+    "low",
+    "high",
+    "detectable",
+    "welch_p",
+    "permutation_p",
+    "permutation_exact",
+    "paired_p",
+)
+
+
+def claims_frame(rows: Sequence[tuple[str, str, ClaimRow]]) -> pd.DataFrame:
+    """
+    The claims tables as data (``claims.csv``): one row per pair, task and claim, with the unrounded numbers of its
+    tests (empty for cells without a verdict and for the rows across tasks, whose probability of improvement is in
+    ``numbers``).
+
+    :param rows: ``(algorithm, baseline, row)``
+    :return: columns ``algo, baseline, task, measure, claim, plan`` (``planned``, ``exploratory`` or ``outside the
+        family``), ``verdict, holm, numbers, difference, low, high, detectable, welch_p, permutation_p,
+        permutation_exact, paired_p``
+    """
+    records = []
+    for algo, baseline, row in rows:
+        across = row.task.startswith("across ")
+        plan = "outside the family" if across else "planned" if row.planned else "exploratory"
+        record = {
+            "algo": algo,
+            "baseline": baseline,
+            "task": row.task,
+            "measure": row.claim.measure,
+            "claim": row.claim.text,
+            "plan": plan,
+            "verdict": row.verdict,
+            "holm": row.holm.strip("*"),
+            "numbers": row.numbers,
+        }
+        tests = dataclasses.asdict(row.tests) if row.tests is not None else {}
+        for key in ("difference", "low", "high", "detectable", "welch_p", "permutation_p", "permutation_exact", "paired_p"):
+            record[key] = tests.get(key, math.nan)
+        records.append(record)
+    return pd.DataFrame(records, columns=list(CLAIMS_COLUMNS))

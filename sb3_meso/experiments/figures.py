@@ -23,7 +23,7 @@ from matplotlib.ticker import EngFormatter
 
 from sb3_meso.experiments import aggregate
 from sb3_meso.experiments.files import write_file
-from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, bootstrap_ci
+from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, t_interval
 from sb3_meso.experiments.tables import algo_order
 
 FIGURES_DIR = "figures"
@@ -53,7 +53,7 @@ def heatmap_file(env_id: str) -> str:
 def _curves(runs: Sequence[dict[str, Any]], column: str) -> dict[tuple[str, str], pd.DataFrame]:
     """
     ``{(env, algo): DataFrame(timesteps, mean, low, high)}`` of ``column`` over seeds, at timesteps all seeds have:
-    the band is the 95% bootstrap CI where ``MIN_SEEDS_FOR_CI`` seeds or more have a value, their range below.
+    the band is the 95% t-interval of the mean where ``MIN_SEEDS_FOR_CI`` seeds or more have a value, their range below.
     """
     result = {}
     for env, algo in sorted({(r["env_id"], r["algo"]) for r in runs}):
@@ -67,7 +67,7 @@ def _curves(runs: Sequence[dict[str, Any]], column: str) -> dict[tuple[str, str]
         rows = []
         for t, values in wide.iterrows():
             x = values.dropna().to_numpy()
-            low, high = bootstrap_ci(x) if len(x) >= MIN_SEEDS_FOR_CI else (float(np.min(x)), float(np.max(x)))
+            low, high = t_interval(x) if len(x) >= MIN_SEEDS_FOR_CI else (float(np.min(x)), float(np.max(x)))
             rows.append({"timesteps": t, "mean": float(np.mean(x)), "low": low, "high": high})
         result[(env, algo)] = pd.DataFrame(rows)
     return result
@@ -86,14 +86,17 @@ def band_note(seed_counts: Sequence[int]) -> str:
     What the bands of a figure over cells with these numbers of seeds are, for its title.
 
     :param seed_counts: one number of seeds per cell drawn
-    :return: the band's description: a 95% bootstrap CI only where every cell has ``MIN_SEEDS_FOR_CI`` seeds
+    :return: the band's description: a 95% t-interval only where every cell has ``MIN_SEEDS_FOR_CI`` seeds
     """
     few = [n for n in seed_counts if n < MIN_SEEDS_FOR_CI]
     if not few:
-        return "band: 95% bootstrap CI over seeds"
+        return "band: 95% t-interval of the mean over seeds"
     if len(few) == len(seed_counts):
         return f"band: range of the seeds (min to max; below {MIN_SEEDS_FOR_CI} seeds, no CI)"
-    return f"band: 95% bootstrap CI over seeds, or the range (min to max) for a curve of fewer than {MIN_SEEDS_FOR_CI} seeds"
+    return (
+        f"band: 95% t-interval of the mean over seeds, or the range (min to max) for a curve of fewer than "
+        f"{MIN_SEEDS_FOR_CI} seeds"
+    )
 
 
 # Policies whose "std" is the same quantity: the std of a diagonal Gaussian before a tanh squashing (SB3's
@@ -206,15 +209,25 @@ def plot_over_training(
     save_figure(fig, path)
 
 
+# Fig. 5 draws this many consecutive action differences of an episode, as the paper does
+HEATMAP_STEPS = 50
+
+
 def plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
+    """
+    Fig. 5 as the paper draws it: ``|a_t - a_(t-1)|`` over ``HEATMAP_STEPS`` consecutive steps (t = 1 .. 50 of the
+    recorded evaluation episode of each algorithm's lowest seed, fewer if it ended sooner) by action dimension, one
+    panel per algorithm, on one colour scale normalised within the environment (divided by the largest value of its
+    panels, so 1 is the env's largest change).
+    """
     group = [r for r in runs if r["env_id"] == env and r["action_diffs"] is not None]
     algos = algo_order([r["algo"] for r in group])
     panels = []
     for algo in algos:
         run = min((r for r in group if r["algo"] == algo), key=lambda r: r["seed"])
-        diffs = run["action_diffs"]
+        diffs = run["action_diffs"].iloc[:HEATMAP_STEPS]
         panels.append((algo, run, diffs[[c for c in diffs.columns if c.startswith("d_")]].to_numpy().T))
-    vmax = max((float(np.max(p)) for _, _, p in panels if p.size), default=1.0) or 1.0
+    scale = max((float(np.max(p)) for _, _, p in panels if p.size), default=1.0) or 1.0
     fig = Figure(figsize=(9, 1.2 + 1.4 * max(1, len(panels))))
     axes = fig.subplots(max(1, len(panels)), 1, squeeze=False, sharex=True)
     image = None
@@ -222,20 +235,27 @@ def plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
         if data.size:
             # column j holds |a_(j+1) - a_j|: episode steps t = 1 .. T-1 on the x axis
             extent = (0.5, data.shape[1] + 0.5, data.shape[0] - 0.5, -0.5)
-            image = ax.imshow(data, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0.0, vmax=vmax, extent=extent)
+            image = ax.imshow(
+                data / scale, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0.0, vmax=1.0, extent=extent
+            )
         ax.set_ylabel(f"{algo}\naction dim")
         ax.set_yticks(range(data.shape[0]))
         smooth = float(data.mean()) if data.size else math.nan
         ax.set_title(
-            f"{algo}, seed {run['seed']}, step {int(run['action_diffs']['timesteps'].iloc[0])}: mean {smooth:.4f}", fontsize=9
+            f"{algo}, seed {run['seed']}, step {int(run['action_diffs']['timesteps'].iloc[0])}: mean {smooth:.4f} over "
+            f"{data.shape[1]} steps",
+            fontsize=9,
         )
     if not panels:
         axes[0, 0].text(0.5, 0.5, "no action differences recorded", ha="center", va="center")
     axes[-1, 0].set_xlabel("episode step t")
-    fig.suptitle(f"{env}: |a_t - a_(t-1)| in one deterministic evaluation episode")
+    fig.suptitle(
+        f"Fig. 5, {env}: |a_t - a_(t-1)| over the first {HEATMAP_STEPS} steps of a deterministic evaluation episode, "
+        f"normalised within the env (1 = {scale:.3g})"
+    )
     fig.tight_layout()
     if image is not None:
-        fig.colorbar(image, ax=axes[:, 0].tolist(), shrink=0.9, label="|a_t - a_(t-1)|")
+        fig.colorbar(image, ax=axes[:, 0].tolist(), shrink=0.9, label="|a_t - a_(t-1)| / env's largest")
     save_figure(fig, path)
 
 

@@ -3,11 +3,12 @@
 
 For each environment, a table with one row per algorithm:
 
-- *final return*: mean over seeds of the last evaluation's ``mean_return`` (after the full budget), with a 95%
-  percentile-bootstrap confidence interval over seeds (``scipy.stats.bootstrap``, 10000 resamples, fixed seed) from
-  ``MIN_SEEDS_FOR_CI`` seeds on (with fewer, the range of the seeds, labelled as a range), and the interquartile mean
-  (``scipy.stats.trim_mean(x, 0.25)``, as rliable computes it) when there are at least ``IQM_MIN_SEEDS`` seeds;
-- *action smoothness* and *control reward* of the last evaluation, mean over seeds;
+- *final return*: mean over seeds of each run's mean return over the evaluations of its last ``FINAL_WINDOW`` of
+  steps, with the 95% Student t-interval of the mean from ``MIN_SEEDS_FOR_CI`` seeds on (with fewer, the range of
+  the seeds, labelled as a range), the interquartile mean (``scipy.stats.trim_mean(x, 0.25)``, as rliable computes
+  it) when there are at least ``IQM_MIN_SEEDS`` seeds, and the last evaluation alone;
+- *action smoothness* and *control reward* of the last evaluation, mean over seeds; the control reward also as
+  Table II gives it (the largest over the seeds) and per step;
 - *wall time* of a run (``run.json``: the sum of its stages where it records them), mean over seeds, and the
   environment and gradient steps it trained (``run.json``'s ``trained_steps`` and ``gradient_steps``; "not recorded"
   for runs written before they existed). A run that took no gradient step is marked "did not train" and kept out of
@@ -15,9 +16,11 @@ For each environment, a table with one row per algorithm:
 
 Across tasks (:mod:`sb3_meso.experiments.aggregate`, with rliable): the probability of improvement of every pair of
 algorithms, the IQM of normalised final return, performance profiles and sample-efficiency curves. The claims
-section judges each claim per task and across tasks, and corrects the per-task verdicts for their number (Holm).
+section judges each claim per task (Welch's test and the exact permutation test) and across tasks, and corrects
+the per-task verdicts for their number (Holm); a results folder's ``plan.yml``
+(:mod:`~sb3_meso.experiments.plan`), fixed before its runs, names the cells it judges, and every other is exploratory.
 
-Figures (PNG, under ``figures/``): learning curves with 95% bootstrap bands (Fig. 4), heatmaps of
+Figures (PNG, under ``figures/``): learning curves with 95% t-interval bands (Fig. 4), heatmaps of
 ``|a_t - a_{t-1}|`` of one evaluation episode per algorithm (Fig. 5), policy std (Fig. 6, one row of panels per kind
 of policy) and ``Qmin`` (Fig. 7) over training, and the two aggregate figures. ``summary.csv`` holds the table's
 numbers unrounded.
@@ -30,6 +33,7 @@ left out and listed with the settings that differ. Every file is written anew in
 from __future__ import annotations
 
 import argparse
+import datetime
 import math
 import os
 import sys
@@ -40,9 +44,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from sb3_meso.experiments import aggregate
-from sb3_meso.experiments.claims import CLAIMS, claims_lines, comparisons
+from sb3_meso.experiments.claims import (
+    CLAIMS,
+    CLAIMS_COLUMNS,
+    ComparisonOf,
+    claim_names,
+    claims_frame,
+    claims_lines,
+    comparisons,
+)
 from sb3_meso.experiments.figures import (
     FIGURE_FILES,
     algo_colors,
@@ -55,8 +68,9 @@ from sb3_meso.experiments.figures import (
     policy_families,
 )
 from sb3_meso.experiments.files import write_file
-from sb3_meso.experiments.runs import did_not_train, load_runs, machines_text, stage_text
-from sb3_meso.experiments.statistics import BOOTSTRAP_SEED, IQM_MIN_SEEDS, MIN_SEEDS_FOR_CI, N_RESAMPLES
+from sb3_meso.experiments.plan import PLAN_FILE, AnalysisPlan, PlanError, read_plan
+from sb3_meso.experiments.runs import FINAL_WINDOW, did_not_train, final_window, load_runs, machines_text, stage_text
+from sb3_meso.experiments.statistics import IQM_MIN_SEEDS, MIN_SEEDS_FOR_CI
 from sb3_meso.experiments.tables import algo_order, markdown_table, summarize
 
 REPORT_FILE = "report.md"
@@ -65,35 +79,33 @@ REPORT_FILE = "report.md"
 SUMMARY_FILE = "summary.csv"
 
 
+# The claims tables as data, one row per pair, task and claim (written when the report has a claims pair with runs)
+CLAIMS_FILE = "claims.csv"
+
+
 class ReportError(ValueError):
     """The report cannot be written as asked: the results folder is not a folder, holds no usable run, or a
     threshold names a task without runs (nothing is written)."""
 
 
 def _final_returns(runs: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[float]]:
-    """Each ``(env, algo)`` cell's final returns, one per run."""
+    """Each ``(env, algo)`` cell's final returns (the mean over each run's final window), one per run."""
     finals: dict[tuple[str, str], list[float]] = defaultdict(list)
     for run in sorted(runs, key=lambda r: r["seed"]):
-        finals[(run["env_id"], run["algo"])].append(float(run["evaluations"]["mean_return"].iloc[-1]))
+        finals[(run["env_id"], run["algo"])].append(float(final_window(run)["mean_return"].mean()))
     return dict(finals)
 
 
-def _step0_returns(runs: Sequence[dict[str, Any]]) -> dict[str, list[float]]:
-    """Each env's returns of the evaluation at step 0 (the untrained policy), one per run that has one."""
-    returns: dict[str, list[float]] = defaultdict(list)
-    for run in runs:
-        evaluations = run["evaluations"]
-        at_zero = evaluations.loc[evaluations["timesteps"] == 0, "mean_return"]
-        if len(at_zero):
-            returns[run["env_id"]].append(float(at_zero.iloc[0]))
-    return dict(returns)
+def _other_pairs(algos: Sequence[str], pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    """The pairs of ``algos`` that no claims pair covers (either way round), for the table of probabilities of improvement."""
+    covered = {frozenset(pair) for pair in pairs}
+    return [(a, b) for i, a in enumerate(algos) for b in algos[i + 1 :] if frozenset((a, b)) not in covered]
 
 
 def aggregate_lines(
     runs: Sequence[dict[str, Any]],
-    all_runs: Sequence[dict[str, Any]],
     pairs: Sequence[tuple[str, str]],
-    comparison: Any,
+    comparison: ComparisonOf,
     figures: Path,
     rel: str,
 ) -> list[str]:
@@ -102,7 +114,6 @@ def aggregate_lines(
     probability of improvement of every pair, the performance profiles and the sample-efficiency curves.
 
     :param runs: the finished runs that trained (every statistic is over them)
-    :param all_runs: every finished run (the untrained policy's return is the step-0 evaluation of each)
     :param pairs: the claims pairs, listed first among the pairs
     :param comparison: as :func:`~sb3_meso.experiments.claims.comparisons` returns it, for ``runs``
     :param figures: the figures folder
@@ -112,31 +123,32 @@ def aggregate_lines(
     tasks = sorted({r["env_id"] for r in runs})
     algos = algo_order([r["algo"] for r in runs])
     finals = _final_returns(runs)
-    scales = aggregate.task_scales(_step0_returns([r for r in all_runs if r["env_id"] in tasks]), finals)
+    scales = aggregate.task_scales(tasks)
     unscaled = [task for task in tasks if isinstance(scales[task], str)]
     min_seeds = aggregate.AGGREGATE_MIN_SEEDS
     lines = [
         "## Across tasks",
         "",
         f"Computed with rliable {aggregate.rliable_version()} over the {len(tasks)} task(s) of this grid. Each "
-        "algorithm's final return is normalised per task: **0 is the untrained policy's return** (the evaluation "
-        "at step 0, mean over every run of the task) and **1 is the best mean final return (over seeds) of any "
-        "algorithm on the task in this grid**; so the scale depends on the algorithms in the grid. 95% CIs: "
-        f"stratified bootstrap (each algorithm's runs resampled within each task), {aggregate.AGGREGATE_REPS} "
-        f"replications, NumPy's global RNG seeded with {aggregate.AGGREGATE_SEED} for every estimate. A statistic "
-        f"needs the same number of runs on every task; from {min_seeds} seeds per task it gets a CI, below only its "
-        "value. A probability of improvement P(A > B) is the chance that a run of A ends above a run of B on a "
-        "task (ties count 1/2), averaged over tasks; it needs no normalisation.",
+        f"run's final return (its mean over the last {FINAL_WINDOW:.0%} of the steps) is normalised per task on fixed "
+        "anchors: **0 is a uniform random policy's return** and **1 a published reference score**, the RL Baselines3 "
+        "Zoo's SAC where it has one (`sb3_meso/experiments/reference_scores.py`; the zoo ran the MuJoCo tasks' -v3 "
+        "versions). The scale is the same whatever algorithms a grid holds. 95% CIs: stratified bootstrap (each "
+        f"algorithm's runs resampled within each task), {aggregate.AGGREGATE_REPS} replications, NumPy's global RNG "
+        f"seeded with {aggregate.AGGREGATE_SEED} for every estimate. A statistic needs the same number of runs on "
+        f"every task; from {min_seeds} seeds per task it gets a CI, below only its value. A probability of "
+        "improvement P(A > B) is the chance that a run of A ends above a run of B on a task (ties count 1/2), "
+        "averaged over tasks; it needs no normalisation.",
         "",
-        "| task | 0: untrained policy (step-0 return, mean over runs) | 1: best mean final return (algorithm) |",
-        "| --- | ---: | ---: |",
+        "| task | 0: random policy's return | 1: reference score | source of the reference |",
+        "| --- | ---: | ---: | --- |",
     ]
     for task in tasks:
         scale = scales[task]
         if isinstance(scale, str):
-            lines.append(f"| {task} | n/a | n/a: {scale} |")
+            lines.append(f"| {task} | n/a | n/a | {scale} |")
         else:
-            lines.append(f"| {task} | {scale.zero:.1f} ({scale.zero_runs} runs) | {scale.one:.1f} ({scale.one_algo}) |")
+            lines.append(f"| {task} | {scale.zero:.1f} | {scale.one:.1f} | {scale.source} |")
     lines += [
         "",
         "### IQM of normalised final return",
@@ -163,15 +175,16 @@ def aggregate_lines(
             else f"range [{matrix.min():.3f}, {matrix.max():.3f}] (no CI)"
         )
         lines.append(f"| {algo} | {n} | {estimate.point:.3f} | {spread} |")
-    covered = {frozenset(pair) for pair in pairs}
-    others = [(a, b) for i, a in enumerate(algos) for b in algos[i + 1 :] if frozenset((a, b)) not in covered]
+    others = _other_pairs(algos, pairs)
     lines += ["", "### Probability of improvement on final return", ""]
     if not [*pairs, *others]:
         lines.append(f"One algorithm ({', '.join(algos)}): no pair to compare.")
     else:
         lines += [
-            "Every pair of algorithms of the grid, the claims pairs first. The CI is judged against 0.5: wholly above "
-            "(A better), wholly below (B better), or containing or touching 0.5 (inconclusive).",
+            "Every pair of algorithms of the grid, the claims pairs first. The verdict judges the CI at the Bonferroni "
+            "level over the report's rows across tasks against 0.5, under each of 5 bootstrap seeds: wholly above (A "
+            "better), wholly below (B better), or containing or touching 0.5, or not the same under every seed "
+            "(inconclusive).",
             "",
             "| A vs B | P(A > B) [95% CI] | verdict |",
             "| --- | --- | --- |",
@@ -207,27 +220,50 @@ def aggregate_lines(
     return lines
 
 
+def _plan_before_runs(results_dir: Path, runs: Sequence[dict[str, Any]]) -> tuple[AnalysisPlan | None, str]:
+    """
+    The results folder's analysis plan, if it was fixed before the first of ``runs`` started; else None and why.
+
+    :raises PlanError: the plan cannot be followed, or names a claim the report does not know
+    """
+    plan = read_plan(results_dir)
+    if plan is None:
+        return None, f"no {PLAN_FILE} in the results folder"
+    known = claim_names([t for _, t in plan.thresholds])
+    if unknown := [c for c in plan.claims if c not in known]:
+        raise PlanError(f"{plan.path}: claim(s) {', '.join(unknown)} unknown; the report's: {', '.join(known)}")
+    started = min((datetime.datetime.fromisoformat(str(r["started_at"])) for r in runs if r.get("started_at")), default=None)
+    if started is not None and started <= plan.fixed_at:
+        return None, (
+            f"{PLAN_FILE} was fixed at {plan.fixed_at.isoformat()}, after the first run started ({started.isoformat()})"
+        )
+    return plan, ""
+
+
 def write_report(
     results_dir: str | os.PathLike,
     output_dir: str | os.PathLike | None = None,
-    claims: Sequence[tuple[str, str]] = (("meso", "sac"),),
+    claims: Sequence[tuple[str, str]] | None = None,
     at: int | None = None,
     thresholds: Sequence[tuple[str, float]] = (),
 ) -> tuple[Path, list[tuple[Path, list[str]]]]:
     """
-    Write ``report.md``, ``summary.csv`` and the figures, each as a new file (a symbolic link in the place of one,
+    Write ``report.md``, ``summary.csv``, ``claims.csv`` (with a claims pair that has runs) and the figures, each as a
+    new file (a symbolic link in the place of one,
     or of ``figures/``, is replaced, never written through).
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
     :param output_dir: where to write (default: ``results_dir``)
-    :param claims: ``(algorithm, baseline)`` pairs whose claims table to write (a pair without runs gets a line saying so)
+    :param claims: ``(algorithm, baseline)`` pairs whose claims table to write (a pair without runs gets a line saying
+        so); default: the pairs of the folder's ``plan.yml``, else ``meso`` vs ``sac``
     :param at: judge every run at this step of its schedule (default: each cell at the largest step all of its runs
         reached; see :func:`~sb3_meso.experiments.runs.load_runs`)
     :param thresholds: ``(env, return)`` pairs: also judge the steps each run took to that mean return on that task
+        (with the plan's thresholds)
     :return: the path of ``report.md``, and what was left out (folder, reasons): runs incomplete or damaged, and
         cells whose runs have different settings
-    :raises ReportError: ``results_dir`` is not a folder or holds no usable run, or a threshold names a task without
-        runs (nothing is written)
+    :raises ReportError: ``results_dir`` is not a folder or holds no usable run, a threshold names a task without
+        runs, or its ``plan.yml`` is not a plan the report can follow (nothing is written)
     :raises OSError: the output cannot be written
     """
     results_dir = Path(results_dir)
@@ -238,6 +274,14 @@ def write_report(
     if not runs:
         reasons = "".join(f"\n  {path}: {'; '.join(problems)}" for path, problems in incomplete)
         raise ReportError(f"no usable finished runs under {results_dir}{reasons}")
+    try:
+        plan, plan_problem = _plan_before_runs(results_dir, [*runs, *failed])
+    except PlanError as error:
+        raise ReportError(str(error)) from None
+    if plan is not None:
+        claims = claims if claims is not None else plan.pairs
+        thresholds = [*plan.thresholds, *(t for t in thresholds if t not in plan.thresholds)]
+    claims = claims if claims is not None else (("meso", "sac"),)
     if unknown := sorted({env for env, _ in thresholds} - {r["env_id"] for r in runs}):
         raise ReportError(f"--threshold names {', '.join(unknown)}, which has no usable runs in {results_dir}")
     stage = stage_text(runs)
@@ -301,14 +345,16 @@ def write_report(
             "",
         ]
     lines += [
-        "Final return: mean over seeds of the deterministic policy's mean return at the last evaluation (at or before "
-        "the step each run is read at: its budget, or the stage named above); 95% CI: percentile bootstrap over seeds "
-        f"({N_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}), "
+        "Final return: mean over seeds of each run's mean return (deterministic policy) over its evaluations in the "
+        f"last {FINAL_WINDOW:.0%} of the steps it is read at (its budget, or the stage named above); the last "
+        "evaluation alone beside it. 95% t-interval: Student's t-interval of the mean over seeds, "
         f"from {MIN_SEEDS_FOR_CI} seeds on; with fewer seeds, the range [min, max] of the seeds instead, labelled "
-        f"`range`, and no CI; IQM: interquartile mean over seeds, shown from {IQM_MIN_SEEDS} seeds on. Action "
+        f"`range`, and no interval; IQM: interquartile mean over seeds, shown from {IQM_MIN_SEEDS} seeds on. Action "
         "smoothness: mean |a_t - a_(t-1)| in env action units (lower is smoother); control reward: episode sum of "
-        "`reward_ctrl` (closer to 0 is cheaper; n/a when the env does not report it); both at the last evaluation, "
-        "mean over seeds. Trained env steps and gradient steps: as each run's `run.json` records them (\"not "
+        "`reward_ctrl` (closer to 0 is cheaper; n/a when the env does not report it), mean over seeds, and as the "
+        "paper's Table II reports it, the largest (closest to 0) over the seeds, and per step (the episode sum over "
+        "the mean episode length); all at the last evaluation. Trained env steps and gradient steps: as each run's "
+        '`run.json` records them ("not '
         'recorded" for runs written before it did); a run with 0 gradient steps is marked **did not train**, in a '
         "row of its own, and left out of the claims, the aggregates across tasks and the figures.",
         "",
@@ -323,21 +369,36 @@ def write_report(
     pairs = [(a, b) for a, b in claims if a in present and b in present]
     # A requested pair without runs (a typo, or a grid not finished yet) is named, so its table is not silently absent
     without_runs = [
-        f"No claims table for `{a}` vs `{b}`: no finished runs of "
-        + " or ".join(f"`{name}`" for name in (a, b) if name not in present)
-        + "."
+        (a, b, "no finished runs of " + " or ".join(f"`{name}`" for name in (a, b) if name not in present))
         for a, b in claims
         if (a, b) not in pairs
     ]
-    comparison = comparisons(trained)
+    # The rows across tasks a report judges: each claim of each claims pair, and return for every other pair of the
+    # grid's algorithms (the table of probabilities of improvement); Bonferroni corrects over them
+    family_size = len(pairs) * len(CLAIMS) + len(_other_pairs(algo_order(list(present)), pairs))
+    comparison = comparisons(trained, family_size=max(1, family_size))
     if trained:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            lines += aggregate_lines(trained, runs, pairs, comparison, figures, rel)
+            lines += aggregate_lines(trained, pairs, comparison, figures, rel)
+    claims_file = output_dir / CLAIMS_FILE
     if pairs or without_runs:
-        lines += claims_lines(trained, pairs, comparison, thresholds) if pairs else ["## The paper's claims", ""]
-        for line in without_runs:
-            lines += [line, ""]
+        claims_section, claims_data = (
+            claims_lines(trained, pairs, comparison, thresholds, plan, plan_problem)
+            if pairs
+            else (["## The paper's claims", ""], claims_frame([]))
+        )
+        lines += claims_section
+        for a, b, why in without_runs:
+            lines += [f"No claims table for `{a}` vs `{b}`: {why}.", ""]
+        missing = pd.DataFrame(
+            [{"algo": a, "baseline": b, "verdict": "no claims table", "numbers": why} for a, b, why in without_runs]
+        )
+        table = pd.concat([claims_data, missing], ignore_index=True).reindex(columns=list(CLAIMS_COLUMNS))
+        write_file(claims_file, table.to_csv(index=False).encode())
+    elif claims_file.is_file() or claims_file.is_symlink():
+        # No pair asked: an earlier report's claims must not stand beside this report
+        claims_file.unlink()
     lines += [
         "## Figures",
         "",
@@ -379,9 +440,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--claims",
         nargs="+",
-        default=["meso:sac"],
+        default=None,
         metavar="ALGO:BASELINE",
-        help="pairs whose claims table to write (default: %(default)s); names as in the report, variants included",
+        help="pairs whose claims table to write (default: the pairs of RESULTS_DIR/plan.yml, else meso:sac); names as "
+        "in the report, variants included; a pair or claim the plan does not name is exploratory",
     )
     parser.add_argument(
         "--at",
@@ -406,8 +468,8 @@ def main(argv: list[str] | None = None) -> None:
         help="exit with status 1 if any run is incomplete or damaged, or a cell mixes settings (left out either way)",
     )
     args = parser.parse_args(argv)
-    pairs = []
-    for item in args.claims:
+    pairs: list[tuple[str, str]] = []
+    for item in args.claims or []:
         algo, sep, baseline = item.partition(":")
         if not sep or not algo or not baseline:
             parser.error(f"--claims: {item!r} is not ALGO:BASELINE")
@@ -425,7 +487,9 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"--threshold: {item!r} is not ENV=RETURN (a number)")
         thresholds.append((env, threshold))
     try:
-        report, incomplete = write_report(args.results_dir, args.output_dir, pairs, args.at, thresholds)
+        report, incomplete = write_report(
+            args.results_dir, args.output_dir, pairs if args.claims is not None else None, args.at, thresholds
+        )
     except ReportError as error:
         raise SystemExit(f"sb3-meso report: {error} (nothing was written)") from None
     except OSError as error:

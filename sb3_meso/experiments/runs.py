@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from sb3_meso.evaluation_files import ACTION_DIFFS_FILE, EVALUATIONS_FILE
@@ -20,6 +21,10 @@ from sb3_meso.experiments.store import ResultsStore, StoredRun, differing_settin
 
 # The columns of evaluations.csv the tables and figures read
 REPORTED_COLUMNS = ("timesteps", "mean_return", "action_smoothness", "ctrl_reward", "policy_std", "q_min_mean")
+
+
+# Final performance: the mean over the evaluations in the last FINAL_WINDOW of the steps a run is read at
+FINAL_WINDOW = 0.1
 
 
 def load_runs(
@@ -101,6 +106,28 @@ def _at_stage(runs: Sequence[dict[str, Any]], at: int | None) -> tuple[list[dict
     return staged, short
 
 
+def final_window(run: dict[str, Any]) -> pd.DataFrame:
+    """
+    The evaluations of a run's last ``FINAL_WINDOW`` of steps: those at or after ``stage - FINAL_WINDOW * stage``
+    (rounded to a step), where ``stage`` is the step the run is read at (its budget, or its stage); at least the last
+    evaluation. At a stage of 100000 with an evaluation every 10000 steps: those at 90000 and 100000.
+    """
+    evaluations = run["evaluations"]
+    stage = int(run.get("stage", evaluations["timesteps"].iloc[-1]))
+    window = evaluations[evaluations["timesteps"] >= stage - round(FINAL_WINDOW * stage)]
+    return window if len(window) else evaluations.iloc[[-1]]
+
+
+def control_per_step(evaluation: pd.Series) -> float:
+    """
+    An evaluation's control reward per step: its mean episode sum of ``reward_ctrl`` over its mean episode length,
+    which is the sum over all its episodes' steps over their number (episodes that fall early cost less in sum, not
+    per step); NaN without a length.
+    """
+    length = float(evaluation.get("mean_ep_length", math.nan))
+    return float(evaluation["ctrl_reward"]) / length if length > 0 else math.nan
+
+
 def run_wall_time(run: dict[str, Any]) -> float:
     """
     A run's wall time: the sum over its recorded stages (every attempt that reached a pause or the end, so a run
@@ -139,7 +166,8 @@ def stage_text(runs: Sequence[dict[str, Any]]) -> str:
 
 def _read_numbers(path: Path, columns: Sequence[str]) -> pd.DataFrame:
     """
-    A CSV file of a run, with ``columns`` checked to be there and to hold numbers.
+    A CSV file of a run, with ``columns`` checked to be there and to hold numbers: none infinite, and the steps and
+    returns none missing.
 
     :raises ValueError: naming the file and the columns that are not
     """
@@ -147,6 +175,12 @@ def _read_numbers(path: Path, columns: Sequence[str]) -> pd.DataFrame:
     bad = [name for name in columns if name not in table or not pd.api.types.is_numeric_dtype(table[name])]
     if bad:
         raise ValueError(f"{path.name}: column(s) {', '.join(bad)} missing or not numbers")
+    # A measure may be missing (NaN: no reward_ctrl, no critic), never infinite; the steps and returns never missing
+    infinite = [name for name in columns if np.isinf(table[name].to_numpy(dtype=np.float64)).any()]
+    missing = [name for name in ("timesteps", "mean_return") if name in columns and table[name].isna().any()]
+    if infinite or missing:
+        what = [f"{name} infinite" for name in infinite] + [f"{name} missing (NaN)" for name in missing]
+        raise ValueError(f"{path.name}: {', '.join(what)} in some row")
     return table
 
 

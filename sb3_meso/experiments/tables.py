@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_meso.experiments.runs import did_not_train, is_count, run_wall_time
-from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, bootstrap_ci, iqm, nanmean
+from sb3_meso.experiments.runs import FINAL_WINDOW, control_per_step, did_not_train, final_window, is_count, run_wall_time
+from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, iqm, nanmean, t_interval
 
 
 def algo_order(algos: Sequence[str]) -> list[str]:
@@ -46,10 +46,12 @@ def summarize(runs: Sequence[dict[str, Any]]) -> pd.DataFrame:
 
     :param runs: finished runs from :func:`~sb3_meso.experiments.runs.load_runs`
     :return: columns ``env, algo, n_seeds, seeds, timesteps, schedule`` (the runs' budget, which their schedules
-        follow), ``final_return_mean, ci_low, ci_high, iqm,
-        action_smoothness, ctrl_reward, wall_time_s, final_return_min, final_return_max, trained_steps,
-        gradient_steps, did_not_train`` (``ci_low``/``ci_high``: the bootstrap CI whatever the number of seeds; the
-        Markdown table shows the range instead below ``MIN_SEEDS_FOR_CI`` seeds)
+        follow), ``final_return_mean`` (mean over seeds of each run's mean return over its final window,
+        :func:`~sb3_meso.experiments.runs.final_window`), ``ci_low, ci_high, iqm, final_return_last`` (the last
+        evaluation alone), ``action_smoothness, ctrl_reward, ctrl_reward_max`` (Table II: the largest over the seeds
+        of their 10-episode mean, as the paper reports it), ``ctrl_per_step, wall_time_s, final_return_min,
+        final_return_max, trained_steps, gradient_steps, did_not_train`` (``ci_low``/``ci_high``: the t-interval
+        whatever the number of seeds; the Markdown table shows the range instead below ``MIN_SEEDS_FOR_CI`` seeds)
     """
     rows = []
     for env in sorted({r["env_id"] for r in runs}):
@@ -66,8 +68,9 @@ def summarize(runs: Sequence[dict[str, Any]]) -> pd.DataFrame:
 def _row_numbers(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The numbers of one row of :func:`summarize`, over the runs ``group``."""
     finals = [r["evaluations"].iloc[-1] for r in group]
-    returns = [float(f["mean_return"]) for f in finals]
-    low, high = bootstrap_ci(returns)
+    returns = [float(final_window(r)["mean_return"].mean()) for r in group]
+    ctrl = [float(f["ctrl_reward"]) for f in finals]
+    low, high = t_interval(returns)
     return {
         "n_seeds": len(group),
         "seeds": " ".join(str(r["seed"]) for r in group),
@@ -77,8 +80,11 @@ def _row_numbers(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "ci_low": low,
         "ci_high": high,
         "iqm": iqm(returns),
+        "final_return_last": float(np.mean([f["mean_return"] for f in finals])),
         "action_smoothness": nanmean([f["action_smoothness"] for f in finals]),
-        "ctrl_reward": nanmean([f["ctrl_reward"] for f in finals]),
+        "ctrl_reward": nanmean(ctrl),
+        "ctrl_reward_max": float(np.nanmax(ctrl)) if not np.all(np.isnan(ctrl)) else math.nan,
+        "ctrl_per_step": nanmean([control_per_step(f) for f in finals]),
         "wall_time_s": float(np.mean([run_wall_time(r) for r in group])),
         "final_return_min": float(np.min(returns)),
         "final_return_max": float(np.max(returns)),
@@ -93,8 +99,8 @@ def number_text(value: float, fmt: str) -> str:
 
 def spread_text(values: Sequence[float], fmt: str) -> str:
     """
-    The spread shown beside a mean over seeds: its 95% bootstrap CI ``[low, high]`` from ``MIN_SEEDS_FOR_CI`` seeds
-    on, the range ``range [min, max]`` below (where a percentile bootstrap is little more than the range).
+    The spread shown beside a mean over seeds: its 95% t-interval ``[low, high]`` from ``MIN_SEEDS_FOR_CI`` seeds on,
+    the range ``range [min, max]`` below.
 
     :param values: one value per seed
     :param fmt: the numbers' format
@@ -103,7 +109,7 @@ def spread_text(values: Sequence[float], fmt: str) -> str:
     x = np.asarray(values, dtype=np.float64)
     if len(x) < MIN_SEEDS_FOR_CI:
         return f"range [{number_text(float(np.min(x)), fmt)}, {number_text(float(np.max(x)), fmt)}]" if len(x) else "n/a"
-    low, high = bootstrap_ci(x)
+    low, high = t_interval(x)
     return f"[{number_text(low, fmt)}, {number_text(high, fmt)}]"
 
 
@@ -113,9 +119,10 @@ def markdown_table(table: pd.DataFrame) -> str:
     :return: the Markdown table
     """
     lines = [
-        f"| algorithm | seeds | steps | final return (mean) | 95% CI (range below {MIN_SEEDS_FOR_CI} seeds) | IQM "
-        "| action smoothness | control reward | wall time / run (s) | trained env steps | gradient steps |",
-        "| --- | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        f"| algorithm | seeds | steps | final return (mean, last {FINAL_WINDOW:.0%}) | 95% t-interval (range below "
+        f"{MIN_SEEDS_FOR_CI} seeds) | IQM | last evaluation | action smoothness | control reward | control reward, "
+        "Table II (max over seeds) | control reward per step | wall time / run (s) | trained env steps | gradient steps |",
+        "| --- | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for row in table.itertuples():
         if row.n_seeds < MIN_SEEDS_FOR_CI:
@@ -125,8 +132,9 @@ def markdown_table(table: pd.DataFrame) -> str:
         name = f"{row.algo} (**did not train**)" if row.did_not_train else row.algo
         lines.append(
             f"| {name} | {row.n_seeds} | {row.timesteps} | {row.final_return_mean:.1f} | {spread} "
-            f"| {number_text(row.iqm, '.1f')} "
-            f"| {number_text(row.action_smoothness, '.4f')} | {number_text(row.ctrl_reward, '.4f')} | {row.wall_time_s:.0f} "
+            f"| {number_text(row.iqm, '.1f')} | {row.final_return_last:.1f} "
+            f"| {number_text(row.action_smoothness, '.4f')} | {number_text(row.ctrl_reward, '.4f')} "
+            f"| {number_text(row.ctrl_reward_max, '.4f')} | {number_text(row.ctrl_per_step, '.5f')} | {row.wall_time_s:.0f} "
             f"| {row.trained_steps} | {row.gradient_steps} |"
         )
     return "\n".join(lines)

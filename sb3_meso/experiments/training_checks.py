@@ -136,6 +136,13 @@ def check_training(
             return f"--n-timesteps {steps}" if n_envs_in_grid == 1 else f"--n-timesteps {env}={steps}"
 
         untrained = None
+        batch_size = _setting(algo_class, hyperparams, "batch_size")
+        if isinstance(batch_size, int | float) and not isinstance(batch_size, bool) and batch_size < 1:
+            refusals.append(
+                f"{run}: batch_size {batch_size} is below 1, so no gradient step could take a sample; give at least 1 "
+                f"({_rollout_fix(label, spec.algo, 'batch_size', 256)})"
+            )
+            continue
         learning_starts = _setting(algo_class, hyperparams, "learning_starts")
         collection = _steps_per_collection(algo_class, hyperparams)
         n_envs = int(hyperparams.get("n_envs", 1))
