@@ -21,15 +21,21 @@ PROG = "sb3-meso train"
 
 def _known_args(argv: list[str]) -> argparse.Namespace:
     """
-    The ``--algo``, ``--env`` and ``--gym-packages`` values the zoo's parser will see (the zoo's defaults when absent).
+    The ``--algo``, ``--env``, ``--gym-packages`` and ``--hyperparams`` values the zoo's parser will see (the zoo's
+    defaults when absent).
 
     :param argv: command line arguments, without the program name
-    :return: ``algo``, ``env`` and ``gym_packages``
+    :return: ``algo``, ``env``, ``gym_packages`` and ``hyperparams``
+    :raises Exception: whatever the zoo's ``StoreDict`` raises on a ``--hyperparams`` value it cannot evaluate
     """
+    from rl_zoo3.utils import StoreDict
+
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--algo", type=str, default="ppo")
     parser.add_argument("--env", type=str, default="CartPole-v1")
     parser.add_argument("--gym-packages", type=str, nargs="+", default=[])
+    # As the zoo reads them (its StoreDict evaluates each KEY:VALUE's value as Python)
+    parser.add_argument("-params", "--hyperparams", type=str, nargs="+", action=StoreDict, default={})
     args, _ = parser.parse_known_args(argv)
     return args
 
@@ -52,7 +58,9 @@ def _did_you_mean(word: str, choices: list[str]) -> str:
 def check_arguments(argv: list[str]) -> str | None:
     """
     What the zoo would raise a traceback for, found first: an unknown ``--algo``, an ``--env`` that is not
-    registered (once the ``--gym-packages`` are imported), a ``--gym-packages`` module that is not installed.
+    registered (once the ``--gym-packages`` are imported), a ``--gym-packages`` module that is not installed, and
+    ``--hyperparams`` that the algorithm does not take or whose values it refuses (the messages and "did you mean"
+    of ``sb3-meso compare``).
 
     :param argv: command line arguments, without the program name (MeSO registered in the zoo)
     :return: the message, or ``None`` when they are fine
@@ -60,9 +68,16 @@ def check_arguments(argv: list[str]) -> str | None:
     import gymnasium as gym
     from rl_zoo3.utils import ALGOS
 
-    args = _known_args(argv)
+    from sb3_meso.experiments.grid import hyperparameter_problems
+
+    try:
+        args = _known_args(argv)
+    except Exception as error:  # the zoo's StoreDict evaluates the values: any error of Python's
+        return f"--hyperparams: a value is not a Python literal the zoo can read ({type(error).__name__}: {error})"
     if args.algo not in ALGOS:
         return f"--algo: unknown algorithm {args.algo!r}{_did_you_mean(args.algo, list(ALGOS))}; known: {', '.join(ALGOS)}"
+    if problems := hyperparameter_problems(args.algo, args.algo, ALGOS[args.algo], args.hyperparams):
+        return "; ".join(problems)
     for module in args.gym_packages:
         try:
             importlib.import_module(module)

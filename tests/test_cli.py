@@ -98,6 +98,24 @@ def test_train_with_a_mistyped_algorithm_suggests_the_right_one():
     assert str(error.value).startswith("sb3-meso train: --algo: unknown algorithm 'mseo' (did you mean 'meso'?)")
 
 
+@pytest.mark.parametrize(
+    ("hyperparams", "message"),
+    [
+        (["bta:0.5"], "--hyperparams: meso does not take 'bta' (did you mean 'beta'?)"),
+        (["beta:-1"], "--hyperparams: meso: `beta` must be a finite float >= 0, got -1"),
+        (["beta:abc"], "--hyperparams: a value is not a Python literal the zoo can read (NameError"),
+    ],
+)
+def test_train_answers_bad_hyperparameters_in_one_line_as_compare_does(tmp_path, hyperparams, message):
+    from sb3_meso import train
+
+    argv = ["--algo", "meso", "--env", "Pendulum-v1", "-f", str(tmp_path), "--hyperparams", *hyperparams]
+    with pytest.raises(SystemExit) as error:
+        train.main(argv)
+    assert str(error.value).startswith(f"sb3-meso train: {message}")
+    assert not any(tmp_path.iterdir()), "nothing was written"
+
+
 def test_compare_suggests_algorithms_and_keys():
     from sb3_meso.experiments.arguments import GridError, parse_algo_seeds, parse_hyperparams
     from sb3_meso.experiments.grid import validate_grid

@@ -114,18 +114,34 @@ def validate_grid(
             errors.append(f"--variant: the name {name!r} (a variant of {algo}) is an algorithm's name: give it its own")
     errors += [error for env_id in envs if (error := _check_env(env_id)) is not None]
     for label, (algo, overrides) in labelled_overrides(hyperparams, variants).items():
-        if algo not in classes or not overrides:
-            continue
-        accepted = set(inspect.signature(classes[algo].__init__).parameters) - {"self", "env"}
-        unknown = sorted(set(overrides) - accepted - ZOO_KEYS)
-        if unknown:
-            which = label if label == algo else f"{label} ({algo})"
-            keys = ", ".join(f"{key!r}{did_you_mean(key, accepted | ZOO_KEYS)}" for key in unknown)
-            errors.append(f"--hyperparams: {which} does not take {keys}")
-        check = getattr(classes[algo], "check_parameters", None)
-        if check is not None:
-            errors += [f"--hyperparams: {label}: {message}" for message in check(**overrides)]
+        if algo in classes and overrides:
+            errors += hyperparameter_problems(label, algo, classes[algo], overrides)
     return sorted(set(errors), key=errors.index)
+
+
+def hyperparameter_problems(label: str, algo: str, algo_class: type, overrides: dict[str, Any]) -> list[str]:
+    """
+    What is wrong with hyperparameter overrides of one algorithm (``compare``'s and ``train``'s ``--hyperparams``):
+    keys that neither its constructor nor the zoo takes (with a "did you mean"), and values its own checks refuse
+    (MeSO's ``check_parameters``).
+
+    :param label: the name the runs go by (the algorithm, or a variant of it)
+    :param algo: the algorithm
+    :param algo_class: its class
+    :param overrides: ``{key: value}``
+    :return: one message per problem
+    """
+    problems = []
+    accepted = set(inspect.signature(algo_class.__init__).parameters) - {"self", "env"}
+    unknown = sorted(set(overrides) - accepted - ZOO_KEYS)
+    if unknown:
+        which = label if label == algo else f"{label} ({algo})"
+        keys = ", ".join(f"{key!r}{did_you_mean(key, accepted | ZOO_KEYS)}" for key in unknown)
+        problems.append(f"--hyperparams: {which} does not take {keys}")
+    check = getattr(algo_class, "check_parameters", None)
+    if check is not None:
+        problems += [f"--hyperparams: {label}: {message}" for message in check(**overrides)]
+    return problems
 
 
 def unrunnable_here(
