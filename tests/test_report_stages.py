@@ -264,6 +264,15 @@ def test_a_plan_fixed_after_the_first_run_started_is_not_followed(tmp_path):
     assert "planned" not in set(claims["plan"])
 
 
+def test_a_plan_is_not_followed_when_a_run_records_no_start(tmp_path):
+    results = planned_grid(tmp_path / "results", started_at="2026-12-02T10:00:00+00:00")
+    write_paused_run(results, "meso", 9, [0, 10, 20, 30, 40])  # no started_at
+    report.main([str(results), "--output-dir", str(tmp_path)])
+    markdown = (tmp_path / report.REPORT_FILE).read_text()
+    assert "**No analysis plan** (plan.yml cannot be checked against the runs: not every run.json" in markdown
+    assert "planned" not in set(pd.read_csv(tmp_path / report.CLAIMS_FILE)["plan"])
+
+
 @pytest.mark.parametrize(
     "change, message",
     [

@@ -360,13 +360,12 @@ def compare(
         for seed in VERDICT_SEEDS
         for corrected in [probability_of_improvement(sign * a, sign * b, seed=seed, confidence=level)]
     ]
-    verdict = verdicts[0] if len(set(verdicts)) == 1 else "inconclusive"
-    counts = ", ".join(f"{v} under {verdicts.count(v)}" for v in sorted(set(verdicts)))
-    stability = f"; verdict at the {level:.2%} level (Bonferroni over {family_size} rows), the same under bootstrap seeds "
-    stability += (
-        f"{VERDICT_SEEDS[0]}-{VERDICT_SEEDS[-1]}"
-        if len(set(verdicts)) == 1
-        else f"{VERDICT_SEEDS[0]}-{VERDICT_SEEDS[-1]}: no ({counts})"
+    stable = len(set(verdicts)) == 1
+    verdict = verdicts[0] if stable else "inconclusive"
+    counts = "" if stable else ": no (" + ", ".join(f"{v} under {verdicts.count(v)}" for v in sorted(set(verdicts))) + ")"
+    stability = (
+        f"; verdict at the {level:.2%} level (Bonferroni over {family_size} rows), the same under bootstrap seeds "
+        f"{VERDICT_SEEDS[0]}-{VERDICT_SEEDS[-1]}{counts}"
     )
     return Comparison(
         verdict,

@@ -18,7 +18,7 @@ import pandas as pd
 
 from sb3_meso.experiments import aggregate
 from sb3_meso.experiments.plan import AnalysisPlan
-from sb3_meso.experiments.runs import FINAL_WINDOW, control_per_step, final_window, stage_text
+from sb3_meso.experiments.runs import FINAL_WINDOW, control_per_step, final_return, stage_text
 from sb3_meso.experiments.statistics import (
     MIN_SEEDS_FOR_CI,
     TEST_ALPHA,
@@ -101,41 +101,40 @@ def _learning_starts(run: dict[str, Any]) -> int:
     return int(value) if isinstance(value, int | float) and not isinstance(value, bool) else 0
 
 
-def q_spikiness(run: dict[str, Any]) -> tuple[float, float]:
+def q_spikiness(run: dict[str, Any]) -> float:
     """
     The Q spikiness of a run (Fig. 7): the standard deviation of the changes of the replay batch's mean ``Qmin`` from
     one evaluation to the next (a spike is a large jump; a steady rise is not), over the evaluations after the
-    warm-up (those at or before ``learning_starts`` and the ``Q_WARMUP_EVALUATIONS`` after it are left out); and the
-    same divided by the mean ``|Qmin|`` over those evaluations (a swing of 10 is large at a Q of 20 and small at 2000).
+    warm-up (those at or before ``learning_starts`` and the ``Q_WARMUP_EVALUATIONS`` after it are left out), divided
+    by the mean ``|Qmin|`` over those evaluations (a swing of 10 is large at a Q of 20 and small at 2000).
 
-    :return: absolute and relative; NaN with fewer than 3 evaluations left, relative NaN at a mean level of 0
+    :return: the spikiness; NaN with fewer than 3 evaluations left or at a mean level of 0
     """
     evaluations = run["evaluations"]
     after = evaluations[evaluations["timesteps"] > _learning_starts(run)].iloc[Q_WARMUP_EVALUATIONS:]
     q_values = after["q_min_mean"].dropna().to_numpy(dtype=np.float64)
     q_changes = np.diff(q_values)
-    spikiness = float(np.std(q_changes)) if len(q_changes) >= 2 else math.nan
-    q_level = float(np.mean(np.abs(q_values))) if len(q_values) else math.nan
-    return spikiness, spikiness / q_level if q_level > 0 else math.nan
+    if len(q_changes) < 2 or not np.mean(np.abs(q_values)) > 0:
+        return math.nan
+    return float(np.std(q_changes) / np.mean(np.abs(q_values)))
 
 
 def seed_measures(run: dict[str, Any], thresholds: Sequence[float] = ()) -> dict[str, float]:
     """
-    One run's value of each claim's measure: the return over its final window (:func:`final_window`) and at its last
+    One run's value of each claim's measure: the return over its final window (:func:`final_return`) and at its last
     evaluation alone (``final_return_last``); the last evaluation's action smoothness, control reward (the episode
     sum) and control reward per step (the episode sum over the mean episode length), and policy std; the Q spikiness
     (:func:`q_spikiness`); and the steps to each return threshold given (:func:`steps_to_threshold`).
     """
     final = run["evaluations"].iloc[-1]
-    _, relative = q_spikiness(run)
     return {
-        "final_return": float(final_window(run)["mean_return"].mean()),
+        "final_return": final_return(run),
         "final_return_last": float(final["mean_return"]),
         "action_smoothness": float(final["action_smoothness"]),
         "ctrl_reward": float(final["ctrl_reward"]),
         "ctrl_per_step": control_per_step(final),
         "policy_std": float(final["policy_std"]),
-        "q_spikiness_relative": relative,
+        "q_spikiness_relative": q_spikiness(run),
         **{threshold_claim(t).measure: steps_to_threshold(run, t)[0] for t in thresholds},
     }
 
@@ -193,7 +192,8 @@ def claim_verdict(
     )
     if min(len(a), len(b)) < MIN_SEEDS_FOR_CI:
         return "too few seeds for a verdict", numbers, None
-    tests = cell_tests(a, b, paired=paired and len(a) == len(values_a) and len(b) == len(values_b))
+    # Pairs survive only if neither side lost a seed to a missing value
+    tests = cell_tests(a, b, paired=paired and len(a) == len(values_a) == len(values_b) == len(b))
     return cell_verdict(tests, higher), numbers, tests
 
 

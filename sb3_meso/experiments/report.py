@@ -69,7 +69,7 @@ from sb3_meso.experiments.figures import (
 )
 from sb3_meso.experiments.files import write_file
 from sb3_meso.experiments.plan import PLAN_FILE, AnalysisPlan, PlanError, read_plan
-from sb3_meso.experiments.runs import FINAL_WINDOW, did_not_train, final_window, load_runs, machines_text, stage_text
+from sb3_meso.experiments.runs import FINAL_WINDOW, did_not_train, final_return, load_runs, machines_text, stage_text
 from sb3_meso.experiments.statistics import IQM_MIN_SEEDS, MIN_SEEDS_FOR_CI
 from sb3_meso.experiments.tables import algo_order, markdown_table, summarize
 
@@ -92,7 +92,7 @@ def _final_returns(runs: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list
     """Each ``(env, algo)`` cell's final returns (the mean over each run's final window), one per run."""
     finals: dict[tuple[str, str], list[float]] = defaultdict(list)
     for run in sorted(runs, key=lambda r: r["seed"]):
-        finals[(run["env_id"], run["algo"])].append(float(final_window(run)["mean_return"].mean()))
+        finals[(run["env_id"], run["algo"])].append(final_return(run))
     return dict(finals)
 
 
@@ -232,7 +232,14 @@ def _plan_before_runs(results_dir: Path, runs: Sequence[dict[str, Any]]) -> tupl
     known = claim_names([t for _, t in plan.thresholds])
     if unknown := [c for c in plan.claims if c not in known]:
         raise PlanError(f"{plan.path}: claim(s) {', '.join(unknown)} unknown; the report's: {', '.join(known)}")
-    started = min((datetime.datetime.fromisoformat(str(r["started_at"])) for r in runs if r.get("started_at")), default=None)
+    try:
+        starts = [datetime.datetime.fromisoformat(str(r["started_at"])) for r in runs]
+        if any(start.tzinfo is None for start in starts):
+            raise ValueError("a start time without a time zone")
+    except (KeyError, ValueError):
+        # Without every run's start, nothing shows that the plan came first
+        return None, f"{PLAN_FILE} cannot be checked against the runs: not every run.json records a valid started_at"
+    started = min(starts, default=None)
     if started is not None and started <= plan.fixed_at:
         return None, (
             f"{PLAN_FILE} was fixed at {plan.fixed_at.isoformat()}, after the first run started ({started.isoformat()})"

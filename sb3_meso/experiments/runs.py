@@ -118,6 +118,11 @@ def final_window(run: dict[str, Any]) -> pd.DataFrame:
     return window if len(window) else evaluations.iloc[[-1]]
 
 
+def final_return(run: dict[str, Any]) -> float:
+    """A run's final return: its mean evaluation return over its final window (:func:`final_window`)."""
+    return float(final_window(run)["mean_return"].mean())
+
+
 def control_per_step(evaluation: pd.Series) -> float:
     """
     An evaluation's control reward per step: its mean episode sum of ``reward_ctrl`` over its mean episode length,

@@ -198,7 +198,8 @@ def cell_tests(values_a: Sequence[float], values_b: Sequence[float], paired: boo
     """
     :param values_a: A's values, one per seed (at least 2)
     :param values_b: B's values, one per seed (at least 2)
-    :param paired: whether the two lists are the same seeds in the same order (then the paired test is run too)
+    :param paired: whether the two lists are the same seeds in the same order (then the paired test is run too; they
+        must have the same length)
     :return: the cell's tests
     """
     a, b = np.asarray(values_a, dtype=np.float64), np.asarray(values_b, dtype=np.float64)
@@ -215,7 +216,7 @@ def cell_tests(values_a: Sequence[float], values_b: Sequence[float], paired: boo
         welch_p=float(welch.p_value),
         permutation_p=float(permutation_p),
         permutation_exact=exact,
-        paired_p=float(paired_t_p_value(a, b)) if paired and len(a) == len(b) else math.nan,
+        paired_p=float(paired_t_p_value(a, b)) if paired else math.nan,
     )
 
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_meso.experiments.runs import FINAL_WINDOW, control_per_step, did_not_train, final_window, is_count, run_wall_time
+from sb3_meso.experiments.runs import FINAL_WINDOW, control_per_step, did_not_train, final_return, is_count, run_wall_time
 from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, iqm, nanmean, t_interval
 
 
@@ -68,7 +68,7 @@ def summarize(runs: Sequence[dict[str, Any]]) -> pd.DataFrame:
 def _row_numbers(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The numbers of one row of :func:`summarize`, over the runs ``group``."""
     finals = [r["evaluations"].iloc[-1] for r in group]
-    returns = [float(final_window(r)["mean_return"].mean()) for r in group]
+    returns = [final_return(r) for r in group]
     ctrl = [float(f["ctrl_reward"]) for f in finals]
     low, high = t_interval(returns)
     return {
