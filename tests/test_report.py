@@ -72,7 +72,9 @@ def test_report_on_tiny_grid(tmp_path_factory, tmp_path):
         assert iqm == "n/a"  # 2 seeds < IQM_MIN_SEEDS
         assert smooth == f"{np.mean([f['action_smoothness'] for f in finals]):.4f}"
         assert ctrl == ctrl_max == per_step == "n/a"  # Pendulum reports no reward_ctrl
-        assert wall == f"{np.mean([info['wall_time_s'] for info in infos]):.0f}"
+        # a run's wall time is the sum over its recorded stages (a few ms apart from run.json's own wall_time_s)
+        walls = [sum(stage["wall_time_s"] for stage in info["stages"]) for info in infos]
+        assert wall == f"{np.mean(walls):.0f}"
         # what the runner recorded: the seeds of a cell train the same steps
         assert trained == str(infos[0]["trained_steps"]) and gradient == str(infos[0]["gradient_steps"])
         assert {info["trained_steps"] for info in infos} == {infos[0]["trained_steps"]} and infos[0]["gradient_steps"] > 0
