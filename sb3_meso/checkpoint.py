@@ -54,7 +54,9 @@ from stable_baselines3.common.distributions import StateDependentNoiseDistributi
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-CHECKPOINT_FORMAT = 2
+from sb3_meso.common.numerics import INSTRUCTION_SET, SWITCHES, numerics
+
+CHECKPOINT_FORMAT = 3
 MANIFEST_FILE = "manifest.json"
 MODEL_FILE = "model.zip"
 STATE_FILE = "state.pkl"
@@ -167,10 +169,29 @@ def _versions() -> dict[str, str]:
 
 
 def _identity(model: BaseAlgorithm) -> dict[str, Any]:
-    """What a checkpoint belongs to: the algorithm, the envs and the library versions."""
+    """What a checkpoint belongs to: the algorithm, the envs, the library versions and the numeric switches."""
     env = model.get_env()
     env_ids = [getattr(spec, "id", None) for spec in (env.get_attr("spec") if env is not None else [])]
-    return {"algorithm": type(model).__name__, "env_ids": env_ids, "n_envs": model.n_envs, "versions": _versions()}
+    return {
+        "algorithm": type(model).__name__,
+        "env_ids": env_ids,
+        "n_envs": model.n_envs,
+        "versions": _versions(),
+        "numerics": numerics(model),
+    }
+
+
+def _numerics_changes(saved: dict[str, Any], model: BaseAlgorithm) -> tuple[dict[str, Any], dict[str, Any]]:
+    """
+    How the numeric switches the loaded ``model`` runs under differ from the checkpoint's ``saved`` ones.
+
+    :return: the switches (:data:`~sb3_meso.common.numerics.SWITCHES`) that differ, and the instruction set if it
+        differs, each as ``{name: [checkpoint's, this process's]}``
+    """
+    now = numerics(model)
+    changed = {name: [saved.get(name), now[name]] for name in SWITCHES if saved.get(name) != now[name]}
+    moved = {name: [saved.get(name), now[name]] for name in (INSTRUCTION_SET,) if saved.get(name) != now[name]}
+    return changed, moved
 
 
 # --- random generators --------------------------------------------------------------------------------------------
@@ -582,8 +603,11 @@ def load_checkpoint(
     :param save_path: the checkpoint folder that :class:`ExactCheckpointCallback` writes
     :param algorithm_class: the model's class (``MeSO``, ``SAC``, ...)
     :param env: a fresh VecEnv built as the run's
-    :param allow_version_change: resume although the package's training code or a library version differs from
-        the checkpoint's (the numbers may then differ from an uninterrupted run; the resume is recorded as not exact)
+    :param allow_version_change: resume although the package's training code, a library version or a numeric
+        switch (compiled or eager update, bf16, device: :mod:`sb3_meso.common.numerics`) differs from the
+        checkpoint's (the numbers may then differ from an uninterrupted run; the resume is recorded as not exact).
+        A resume on another instruction set (an AVX2 machine after an AVX-512 one) is allowed and recorded as not
+        exact
     :param callbacks_with_state: fresh instances of the callbacks the run checkpointed the state of, in the same
         order (see :class:`ExactCheckpointCallback`); they continue from it
     :param load_kwargs: passed to ``algorithm_class.load``
@@ -609,6 +633,14 @@ def load_checkpoint(
         )
     # force_reset=False: the run goes on from its last observation, as uninterrupted (SB3's default resets the env)
     model = algorithm_class.load(checkpoint / MODEL_FILE, env=env, force_reset=False, **load_kwargs)
+    switched, moved = _numerics_changes(identity["numerics"], model)
+    if switched and not allow_version_change:
+        raise CheckpointError(
+            f"{checkpoint} was written by a run under other numeric switches ({switched}: checkpoint's, this "
+            "process's); load it as the run ran (compile_update, or the SB3_MESO_COMPILE_UPDATE environment "
+            "variable, bf16_matmul, device), or pass allow_version_change=True to resume anyway (the run then "
+            "records that it was not exact)"
+        )
     # The model's spaces are the env's, as in the run (load unpickles copies): the warm-up draws of
     # ``action_space.sample()`` advance the env's generator, as they did
     model.action_space = model.get_env().action_space
@@ -633,7 +665,7 @@ def load_checkpoint(
         callback._chunks = list(buffer_meta["chunks"])
         callback._saved_pos = buffer.pos
     callback._saved_timesteps = manifest["num_timesteps"]
-    callback.resumes = _record_resume(Path(save_path), manifest["num_timesteps"], changed)
+    callback.resumes = _record_resume(Path(save_path), manifest["num_timesteps"], changed, {**switched, **moved})
     callback._pending_restore = {"logger": state["logger"], "action_noise": state["action_noise"]}
     if state["rng_before_draw"] is not None:
         callback._pending_draw = (state["rng_before_draw"], state["rng"])
@@ -643,8 +675,13 @@ def load_checkpoint(
     return model, callback
 
 
-def _record_resume(save_path: Path, from_step: int, versions_changed: dict[str, Any]) -> list[dict[str, Any]]:
-    """Add this resume to the run's ``resumes.json`` and return them all."""
+def _record_resume(
+    save_path: Path, from_step: int, versions_changed: dict[str, Any], numerics_changed: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """
+    Add this resume to the run's ``resumes.json`` and return them all. It is exact when neither the versions nor the
+    numeric switches or instruction set (``numerics_changed``) differ from the checkpoint's.
+    """
     resumes_path = save_path / RESUMES_FILE
     try:
         resumes = json.loads(resumes_path.read_text()) if resumes_path.exists() else []
@@ -660,8 +697,9 @@ def _record_resume(save_path: Path, from_step: int, versions_changed: dict[str, 
             "from_step": from_step,
             # Work lost to the stop and done again from the checkpoint, to REACHED_EVERY steps; no number changes
             "steps_run_again": max(0, reached - from_step),
-            "exact": not versions_changed,
+            "exact": not versions_changed and not numerics_changed,
             "versions_changed": versions_changed,
+            "numerics_changed": numerics_changed,
         }
     )
     _write_durably(resumes_path, json.dumps(resumes, indent=1).encode())

@@ -315,6 +315,46 @@ def test_a_checkpoint_of_other_code_is_refused_unless_allowed(tmp_path, monkeypa
     assert entry["versions_changed"] == {"sb3_meso_training_code": [versions["sb3_meso_training_code"], "0123456789abcdef"]}
 
 
+@pytest.mark.parametrize("written, resumed", [("0", "1"), ("1", "0")])
+def test_a_checkpoint_of_the_other_update_is_refused_unless_allowed(tmp_path, monkeypatch, written, resumed):
+    # compile_update=None (the default) follows SB3_MESO_COMPILE_UPDATE in the process that loads the model, so a
+    # checkpoint written eagerly would otherwise resume compiled, and the reverse; learning_starts beyond the
+    # steps run: nothing trains, so nothing compiles
+    monkeypatch.setenv("SB3_MESO_COMPILE_UPDATE", written)
+    model = MeSO("MlpPolicy", new_env("Pendulum-v1"), **dict(OFF_POLICY, learning_starts=1000))
+    assert model.uses_compiled_update == (written == "1")
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
+    monkeypatch.setenv("SB3_MESO_COMPILE_UPDATE", resumed)
+    switch = {"compiled_update": [written == "1", resumed == "1"]}
+    with pytest.raises(CheckpointError, match="other numeric switches.*compiled_update.*SB3_MESO_COMPILE_UPDATE"):
+        load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"))
+    assert not (tmp_path / "run" / RESUMES_FILE).exists()
+    loaded, _ = load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"), allow_version_change=True)
+    assert loaded.uses_compiled_update == (resumed == "1")
+    (entry,) = json.loads((tmp_path / "run" / RESUMES_FILE).read_text())
+    assert not entry["exact"] and entry["numerics_changed"] == switch
+
+
+def test_a_resume_on_another_instruction_set_runs_on_and_is_recorded_as_not_exact(tmp_path, monkeypatch):
+    from sb3_meso.common import numerics
+
+    full = uninterrupted("meso", "Pendulum-v1", tmp_path)
+    here = numerics.instruction_set(th.device("cpu"))
+    monkeypatch.setattr(numerics, "instruction_set", lambda device: "OTHER")
+    model = new_model("meso", "Pendulum-v1")
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
+    monkeypatch.undo()
+    resumed = resume(tmp_path / "run", MeSO, new_env("Pendulum-v1"), FREQ)
+    # Not another machine in truth, so the numbers are the same; the record says that they need not have been
+    assert_same_run(full, resumed)
+    (entry,) = json.loads((tmp_path / "run" / RESUMES_FILE).read_text())
+    assert not entry["exact"]
+    assert entry["numerics_changed"] == {"instruction_set": ["OTHER", here]}
+    assert entry["versions_changed"] == {}
+
+
 def test_a_full_disk_while_checkpointing_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
     full = uninterrupted("meso", "Pendulum-v1", tmp_path)
     write = checkpoint_module._write_durably

@@ -143,6 +143,8 @@ def edited_meso_yml(tmp_path: Path) -> str:
         ("budget", "the finished runs have n_timesteps 300, this grid asks for 400"),
         ("meso.yml", "the finished runs have hyperparams.learning_rate 0.001, this grid asks for 0.002"),
         ("version", "the finished runs have sb3_meso 0.1.0, this grid asks for 99.0"),
+        # The runs were eager (the test suite's SB3_MESO_COMPILE_UPDATE=0); the compiled step computes other digits
+        ("compiled", "the finished runs have numerics.compiled_update false, this grid asks for true"),
     ],
 )
 def test_runs_of_another_configuration_do_not_join_a_cell(grid_copy, tmp_path, monkeypatch, capsys, change, expected):
@@ -159,6 +161,8 @@ def test_runs_of_another_configuration_do_not_join_a_cell(grid_copy, tmp_path, m
         monkeypatch.setattr(
             "sb3_meso.zoo.default_conf_file", lambda algo: edited if algo == "meso" else default_conf_file(algo)
         )
+    elif change == "compiled":
+        monkeypatch.setenv("SB3_MESO_COMPILE_UPDATE", "1")
     else:
         versions = runner._versions()
         monkeypatch.setattr(runner, "_versions", lambda: {**versions, "sb3_meso": "99.0"})

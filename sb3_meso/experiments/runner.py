@@ -27,6 +27,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from sb3_meso.experiments.arguments import zoo_algorithm_classes
 from sb3_meso.experiments.spec import SPEC_KEYS, RunSpec, experiment_manager, zoo_hyperparams
 from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, ResultsStore, StoredRun
 
@@ -105,6 +106,7 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         checkpoint_dirs,
         load_checkpoint,
     )
+    from sb3_meso.common.numerics import numerics
 
     started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     start = time.perf_counter()
@@ -174,6 +176,7 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         # The checkpoints served their purpose; a finished run's folder holds its results only
         shutil.rmtree(checkpoint_path, ignore_errors=True)
     info["trained_steps"], info["gradient_steps"] = int(model.num_timesteps), _gradient_steps(model)
+    info["numerics"] = numerics(model)
     return {"n_timesteps": int(exp_manager.n_timesteps), "hyperparams": dict(saved_hyperparams), "stages": stages, **info}
 
 
@@ -248,7 +251,8 @@ def expected_info(spec: RunSpec) -> dict[str, Any]:
     """
     The ``run.json`` a run will commit once finished, as far as it is known before it starts: all of its settings
     (:attr:`~sb3_meso.experiments.store.StoredRun.settings`: its spec, the hyperparameters the zoo will resolve from
-    its hyperparameter file and overrides, its budget, the packages' versions), none of what only the run itself
+    its hyperparameter file and overrides, its budget, the packages' versions, the numeric switches it will run
+    under: :func:`~sb3_meso.common.numerics.requested_numerics`), none of what only the run itself
     records (times, host, integrity). A finished run of the same cell with other settings is another configuration.
 
     :param spec: the run
@@ -258,6 +262,11 @@ def expected_info(spec: RunSpec) -> dict[str, Any]:
     hyperparams = zoo_hyperparams(spec)
     if hyperparams is not None:
         info["hyperparams"] = hyperparams
+        algorithm_class = zoo_algorithm_classes().get(spec.algo)
+        if algorithm_class is not None:
+            from sb3_meso.common.numerics import requested_numerics
+
+            info["numerics"] = requested_numerics(algorithm_class, hyperparams, spec.device)
         # the budget _train records: the zoo's own where the spec leaves it (0), read as the zoo reads it
         with contextlib.suppress(KeyError, TypeError, ValueError):
             info["n_timesteps"] = spec.n_timesteps or int(hyperparams["n_timesteps"])

@@ -74,6 +74,9 @@ PER_RUN_KEYS = frozenset(
         "versions.python",
         "versions.torch",
         "versions.numpy",
+        # the machine's instruction set: the same experiment on an AVX2 or an AVX-512 machine (the numeric switches
+        # that are settings, compiled or eager, bf16, device, are the rest of "numerics")
+        "numerics.instruction_set",
         # exact checkpoints change no number: how often a run took them, and whether it was resumed from one
         "checkpoint_freq",
         "checkpoint_dir",
