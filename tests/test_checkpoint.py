@@ -327,7 +327,7 @@ def test_a_checkpoint_of_the_other_update_is_refused_unless_allowed(tmp_path, mo
         model.learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
     monkeypatch.setenv("SB3_MESO_COMPILE_UPDATE", resumed)
     switch = {"compiled_update": [written == "1", resumed == "1"]}
-    with pytest.raises(CheckpointError, match="other numeric switches.*compiled_update.*SB3_MESO_COMPILE_UPDATE"):
+    with pytest.raises(CheckpointError, match=r"other numeric switches.*compiled_update.*SB3_MESO_COMPILE_UPDATE"):
         load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"))
     assert not (tmp_path / "run" / RESUMES_FILE).exists()
     loaded, _ = load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"), allow_version_change=True)
