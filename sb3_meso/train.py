@@ -5,7 +5,8 @@ Same flags as ``python -m rl_zoo3.train``: this registers ``meso`` in the zoo, t
 With ``--algo meso`` and no ``--conf-file``, the hyperparameters come from the shipped ``meso.yml``;
 every other algorithm reads the zoo's own ``hyperparams/<algo>.yml``.
 
-An unknown algorithm, an unregistered env id or an env without hyperparameters in the file is one line of error
+An unknown algorithm, ``--hyperparams`` the algorithm does not take or whose values it refuses, an unregistered env
+id, ``--env-kwargs`` the env does not take, and an env without hyperparameters in the file are one line of error
 (with a "did you mean"), not the zoo's traceback.
 """
 
@@ -13,29 +14,59 @@ import argparse
 import difflib
 import importlib
 import sys
+from collections.abc import Callable, Iterable
+from typing import Any
 
+import gymnasium as gym
+from rl_zoo3.utils import StoreDict
+
+from sb3_meso.common.parameters import keyword_names
 from sb3_meso.zoo import default_conf_file, register_meso_in_zoo, run_zoo_command
 
 PROG = "sb3-meso train"
 
+# The keywords ``gym.make`` takes itself; every other one goes to the env's constructor
+_MAKE_KEYWORDS = ("max_episode_steps", "disable_env_checker")
+
+
+class ZooArgumentError(Exception):
+    """A zoo command line argument that the zoo would answer with a traceback; the message is one line."""
+
+
+class NamedStoreDict(StoreDict):
+    """
+    The zoo's ``KEY:VALUE`` action (it evaluates each value as Python), whose errors name the option and what is
+    wrong: :class:`ZooArgumentError` instead of whatever Python's ``eval`` raised.
+    """
+
+    def __call__(
+        self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option_string: Any = None
+    ) -> None:
+        try:
+            super().__call__(parser, namespace, values, option_string)
+        except Exception as error:  # the zoo evaluates the values: any error of Python's
+            option = max(self.option_strings, key=len)
+            raise ZooArgumentError(
+                f"{option}: a value is not a Python literal the zoo can read ({type(error).__name__}: {error})"
+            ) from error
+
 
 def _known_args(argv: list[str]) -> argparse.Namespace:
     """
-    The ``--algo``, ``--env``, ``--gym-packages`` and ``--hyperparams`` values the zoo's parser will see (the zoo's
-    defaults when absent).
+    The ``--algo``, ``--env``, ``--gym-packages``, ``--hyperparams`` and ``--env-kwargs`` values the zoo's parser
+    will see (the zoo's defaults when absent).
 
     :param argv: command line arguments, without the program name
-    :return: ``algo``, ``env``, ``gym_packages`` and ``hyperparams``
-    :raises Exception: whatever the zoo's ``StoreDict`` raises on a ``--hyperparams`` value it cannot evaluate
+    :return: ``algo``, ``env``, ``gym_packages``, ``hyperparams`` and ``env_kwargs``
+    :raises ZooArgumentError: a ``--hyperparams`` or ``--env-kwargs`` value the zoo cannot evaluate
     """
-    from rl_zoo3.utils import StoreDict
-
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--algo", type=str, default="ppo")
     parser.add_argument("--env", type=str, default="CartPole-v1")
     parser.add_argument("--gym-packages", type=str, nargs="+", default=[])
-    # As the zoo reads them (its StoreDict evaluates each KEY:VALUE's value as Python)
-    parser.add_argument("-params", "--hyperparams", type=str, nargs="+", action=StoreDict, default={})
+    # As the zoo reads them
+    parser.add_argument("-params", "--hyperparams", type=str, nargs="+", action=NamedStoreDict, default={})
+    parser.add_argument("--env-kwargs", type=str, nargs="+", action=NamedStoreDict, default={})
     args, _ = parser.parse_known_args(argv)
     return args
 
@@ -55,39 +86,97 @@ def _did_you_mean(word: str, choices: list[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def check_arguments(argv: list[str]) -> str | None:
+def algorithm_problem(args: argparse.Namespace) -> str | None:
     """
-    What the zoo would raise a traceback for, found first: an unknown ``--algo``, an ``--env`` that is not
-    registered (once the ``--gym-packages`` are imported), a ``--gym-packages`` module that is not installed, and
-    ``--hyperparams`` that the algorithm does not take or whose values it refuses (the messages and "did you mean"
-    of ``sb3-meso compare``).
+    What is wrong with the ``--algo`` value (MeSO registered in the zoo).
 
-    :param argv: command line arguments, without the program name (MeSO registered in the zoo)
-    :return: the message, or ``None`` when they are fine
+    :param args: the command line's values, ``algo`` among them
+    :return: the message, or ``None`` when the zoo knows the algorithm
     """
-    import gymnasium as gym
+    from rl_zoo3.utils import ALGOS
+
+    if args.algo not in ALGOS:
+        return f"--algo: unknown algorithm {args.algo!r}{_did_you_mean(args.algo, list(ALGOS))}; known: {', '.join(ALGOS)}"
+    return None
+
+
+def hyperparameter_problem(args: argparse.Namespace) -> str | None:
+    """
+    ``--hyperparams`` that the algorithm does not take or whose values it refuses, with the messages and "did you
+    mean" of ``sb3-meso compare``.
+
+    :param args: the command line's values, ``algo`` (one the zoo knows) and ``hyperparams`` among them
+    :return: the messages, or ``None`` when they are fine
+    """
     from rl_zoo3.utils import ALGOS
 
     from sb3_meso.experiments.grid import hyperparameter_problems
 
-    try:
-        args = _known_args(argv)
-    except Exception as error:  # the zoo's StoreDict evaluates the values: any error of Python's
-        return f"--hyperparams: a value is not a Python literal the zoo can read ({type(error).__name__}: {error})"
-    if args.algo not in ALGOS:
-        return f"--algo: unknown algorithm {args.algo!r}{_did_you_mean(args.algo, list(ALGOS))}; known: {', '.join(ALGOS)}"
-    if problems := hyperparameter_problems(args.algo, args.algo, ALGOS[args.algo], args.hyperparams):
-        return "; ".join(problems)
+    problems = hyperparameter_problems(args.algo, args.algo, ALGOS[args.algo], args.hyperparams)
+    return "; ".join(problems) if problems else None
+
+
+def environment_problem(args: argparse.Namespace) -> str | None:
+    """
+    What the zoo would raise a traceback for in its environment's arguments: a ``--gym-packages`` module that is not
+    installed, an ``--env`` that is not registered (once those modules are imported), and ``--env-kwargs`` keys that
+    the env's constructor does not take (with a "did you mean").
+
+    :param args: the command line's values, ``env``, ``gym_packages`` and ``env_kwargs`` among them
+    :return: the message, or ``None`` when they are fine
+    """
     for module in args.gym_packages:
         try:
             importlib.import_module(module)
         except ImportError as error:
             return f"--gym-packages: {module!r} cannot be imported ({error})"
     try:
-        gym.spec(args.env)
+        spec = gym.spec(args.env)
     except gym.error.Error as error:
         return f"--env: {args.env!r} is not a registered environment id: {error}"
+    try:
+        creator = spec.entry_point if callable(spec.entry_point) else gym.envs.registration.load_env_creator(spec.entry_point)
+    except Exception:  # an env whose module cannot load fails in the zoo, with the module's own error
+        return None
+    accepted = keyword_names(creator)
+    if accepted is None:
+        return None
+    accepted += _MAKE_KEYWORDS
+    if unknown := [key for key in args.env_kwargs if key not in accepted]:
+        keys = ", ".join(f"{key!r}{_did_you_mean(key, accepted)}" for key in unknown)
+        return f"--env-kwargs: {args.env} does not take {keys}"
     return None
+
+
+def first_problem(
+    argv: list[str],
+    known_args: Callable[[list[str]], argparse.Namespace],
+    checks: Iterable[Callable[[argparse.Namespace], str | None]],
+) -> str | None:
+    """
+    The first of a zoo command's problems that the zoo would answer with a traceback.
+
+    :param argv: command line arguments, without the program name (MeSO registered in the zoo)
+    :param known_args: reads the values the checks need from ``argv``
+    :param checks: each returns a message, or ``None``; in order, each may rely on the ones before it
+    :return: the message, or ``None`` when there is none
+    """
+    try:
+        args = known_args(argv)
+    except ZooArgumentError as error:
+        return str(error)
+    return next((problem for check in checks if (problem := check(args)) is not None), None)
+
+
+def check_arguments(argv: list[str]) -> str | None:
+    """
+    What the zoo's ``train`` would raise a traceback for, found first: an unknown ``--algo``, bad ``--hyperparams``
+    (:func:`hyperparameter_problem`) and the environment's arguments (:func:`environment_problem`).
+
+    :param argv: command line arguments, without the program name (MeSO registered in the zoo)
+    :return: the message, or ``None`` when they are fine
+    """
+    return first_problem(argv, _known_args, (algorithm_problem, hyperparameter_problem, environment_problem))
 
 
 def main(argv: list[str] | None = None) -> None:

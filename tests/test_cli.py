@@ -1,5 +1,6 @@
 """The ``sb3-meso`` console script dispatches to the module entry points; its messages; its start-up time."""
 
+import importlib
 import subprocess
 import sys
 
@@ -114,6 +115,59 @@ def test_train_answers_bad_hyperparameters_in_one_line_as_compare_does(tmp_path,
         train.main(argv)
     assert str(error.value).startswith(f"sb3-meso train: {message}")
     assert not any(tmp_path.iterdir()), "nothing was written"
+
+
+@pytest.mark.parametrize("command", ["train", "enjoy"])
+@pytest.mark.parametrize(
+    ("env_kwargs", "message"),
+    [
+        (["gg:1"], "--env-kwargs: Pendulum-v1 does not take 'gg' (did you mean 'g'?)"),
+        (["g:abc"], "--env-kwargs: a value is not a Python literal the zoo can read (NameError"),
+    ],
+)
+def test_train_and_enjoy_answer_bad_env_kwargs_in_one_line(tmp_path, command, env_kwargs, message):
+    module = importlib.import_module(f"sb3_meso.{command}")
+    argv = ["--algo", "meso", "--env", "Pendulum-v1", "-f", str(tmp_path), "--env-kwargs", *env_kwargs]
+    with pytest.raises(SystemExit) as error:
+        module.main(argv)
+    assert str(error.value).startswith(f"sb3-meso {command}: {message}")
+    assert not any(tmp_path.iterdir()), "nothing was written"
+
+
+def test_enjoy_after_a_failed_train_says_its_folder_holds_no_model_and_names_one_that_does(tmp_path, capsys):
+    from sb3_meso import MeSO, enjoy, train
+
+    algo_folder = tmp_path / "meso"
+    (algo_folder / "Pendulum-v1_1").mkdir(parents=True)
+    MeSO("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8])).save(algo_folder / "Pendulum-v1_1" / "Pendulum-v1.zip")
+    # A value Pendulum takes as its gravity, and fails on at its first step: the training fails after the zoo made
+    # its experiment folder
+    fast = ["--num-threads", "1", "--seed", "0", "--verbose", "0", "-f", str(tmp_path)]
+    with pytest.raises(TypeError, match="unsupported operand"):
+        train.main(["--algo", "meso", "--env", "Pendulum-v1", "-n", "100", *fast, "--env-kwargs", "g:'abc'"])
+    assert (algo_folder / "Pendulum-v1_2").is_dir() and not (algo_folder / "Pendulum-v1_2" / "Pendulum-v1.zip").exists()
+
+    argv = ["--algo", "meso", "--env", "Pendulum-v1", "-f", str(tmp_path), "-n", "5", "--no-render"]
+    with pytest.raises(SystemExit) as error:
+        enjoy.main(argv)
+    assert str(error.value) == (
+        f"sb3-meso enjoy: {algo_folder / 'Pendulum-v1_2'} holds no model to load (no Pendulum-v1.zip: a training that "
+        f"failed or has not finished leaves none); {algo_folder / 'Pendulum-v1_1'} has one: pass --exp-id 1"
+    )
+    capsys.readouterr()
+    enjoy.main([*argv, "--exp-id", "1"])
+    assert f"Loading {algo_folder / 'Pendulum-v1_1' / 'Pendulum-v1.zip'}" in capsys.readouterr().out
+
+
+def test_enjoy_without_an_experiment_names_the_folder(tmp_path):
+    from sb3_meso import enjoy
+
+    with pytest.raises(SystemExit) as error:
+        enjoy.main(["--algo", "meso", "--env", "Pendulum-v1", "-f", str(tmp_path / "logs")])
+    assert str(error.value) == (
+        f"sb3-meso enjoy: -f/--folder: {tmp_path / 'logs' / 'meso'} holds no experiment of meso on Pendulum-v1 (no "
+        "Pendulum-v1_<N> folder with a model in it): train one first, or give the log folder that sb3-meso train wrote to"
+    )
 
 
 def test_compare_suggests_algorithms_and_keys():

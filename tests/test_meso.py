@@ -1,5 +1,7 @@
 """Core MeSO behaviour: SAC equivalence, losses against a hand computation, the ratio, alpha', bad input."""
 
+import ast
+import inspect
 import io
 import json
 import math
@@ -13,7 +15,7 @@ import torch as th
 from conftest import SAC_EQUIVALENT, RecordingLogger, assert_same_parameters, make_fixed_batch, squashed_log_prob
 from stable_baselines3 import SAC
 
-from sb3_meso import MeSO
+from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
 from sb3_meso.common.objective import forward_kl_log_prob, importance_ratio
 
 # The SB3-layout critic: MeSO reproduces SAC bit for bit on it.
@@ -429,6 +431,7 @@ class ExplodingEnv(gym.Env):
         (dict(forward_kl_gradient="reparameterised"), "`forward_kl_gradient` must be one of ('score', 'pathwise')"),
         (dict(forward_kl_gradient=None), "`forward_kl_gradient`"),
         (dict(compile_update="yes"), "`compile_update` must be a bool or None"),
+        (dict(bf16_matmul=1), "`bf16_matmul` must be a bool"),
     ],
 )
 def test_bad_input_raises_before_env_is_built(kwargs, message):
@@ -549,3 +552,82 @@ def test_check_parameters_lists_every_bad_value():
     assert any("`beta`" in e for e in errors) and any("`ratio_clip`" in e for e in errors)
     assert any("`forward_kl_gradient`" in e for e in errors)
     assert MeSO.check_parameters(beta=0.5, alpha_prime_schedule="constant") == []
+
+
+# --- the constructors' parameters ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algorithm", [MeSO, MeSOTQC, MeSOCrossQ])
+@pytest.mark.parametrize(
+    "keyword, closest",
+    [("bta", "beta"), ("alpha_prime_wieght", "alpha_prime_weight"), ("learnig_rate", "learning_rate")],
+)
+def test_an_unknown_keyword_names_the_closest_parameter_before_env_is_built(algorithm, keyword, closest):
+    with pytest.raises(TypeError) as error:
+        algorithm("MlpPolicy", ExplodingEnv, beta=0.5, **{keyword: 0.5})
+    expected = f"{algorithm.__name__}.__init__() got an unexpected keyword argument {keyword!r}; did you mean {closest!r}?"
+    assert str(error.value) == expected
+    # With nothing close, the message is Python's own (``__init__`` called directly, where Python answers)
+    with pytest.raises(TypeError) as python_error:
+        algorithm.__init__(object.__new__(algorithm), "MlpPolicy", ExplodingEnv, zzzz=1)
+    with pytest.raises(TypeError) as error:
+        algorithm("MlpPolicy", ExplodingEnv, zzzz=1)
+    assert (
+        str(error.value)
+        == str(python_error.value)
+        == f"{algorithm.__name__}.__init__() got an unexpected keyword argument 'zzzz'"
+    )
+
+
+def test_a_subclass_taking_any_keyword_gets_its_keywords():
+    class WithOptions(MeSO):
+        def __init__(self, *args, **kwargs):
+            self.option = kwargs.pop("option")
+            super().__init__(*args, **kwargs)
+
+    assert WithOptions("MlpPolicy", "Pendulum-v1", option=3, beta=0.25).option == 3
+
+
+def test_meso_s_parameters_are_assigned_by_name_as_sac_s_are():
+    """``self.beta = ...``, one line a parameter, not ``setattr`` over ``locals()``: a reader follows each name."""
+    from sb3_meso.common import mixin
+    from sb3_meso.common.parameters import PARAMETER_CHECKS
+    from sb3_meso.meso import meso
+    from sb3_meso.meso_crossq import meso_crossq
+    from sb3_meso.meso_tqc import meso_tqc
+
+    def nodes(module):
+        return list(ast.walk(ast.parse(inspect.getsource(module))))
+
+    assigned = {
+        target.attr
+        for node in nodes(mixin)
+        if isinstance(node, ast.Assign)
+        for target in node.targets
+        if isinstance(target, ast.Attribute) and getattr(target.value, "id", None) == "self"
+    }
+    assert set(PARAMETER_CHECKS) <= assigned
+    for module in (mixin, meso, meso_tqc, meso_crossq):
+        called = {node.func.id for node in nodes(module) if isinstance(node, ast.Call) and isinstance(node.func, ast.Name)}
+        assert not {"setattr", "locals"} & called, module.__name__
+
+
+@pytest.mark.parametrize("algorithm", [MeSO, MeSOTQC, MeSOCrossQ])
+def test_every_class_stores_each_parameter_as_checked(algorithm):
+    model = algorithm(
+        "MlpPolicy",
+        "Pendulum-v1",
+        beta=1,
+        alpha_prime_weight=np.float32(2),
+        alpha_prime_schedule="constant",
+        alpha_prime_horizon=1e3,
+        ratio_clip=[0.5, 2],
+        n_ratio_samples=np.int64(3),
+        forward_kl_gradient="pathwise",
+        policy_kwargs=dict(net_arch=[8]),
+    )
+    stored = {name: getattr(model, name) for name in ("beta", "alpha_prime_weight", "alpha_prime_horizon", "ratio_clip")}
+    assert stored == {"beta": 1.0, "alpha_prime_weight": 2.0, "alpha_prime_horizon": 1000, "ratio_clip": (0.5, 2.0)}
+    assert type(model.alpha_prime_horizon) is int and type(model.n_ratio_samples) is int and model.n_ratio_samples == 3
+    assert (model.alpha_prime_schedule, model.forward_kl_gradient) == ("constant", "pathwise")
+    assert model.meso_parent_algorithm == algorithm._parent_algorithm().__name__

@@ -105,8 +105,7 @@ class MeSOMixin:
     beta: float
     alpha_prime_weight: float
     alpha_prime_schedule: str | Schedule
-    # A model saved before the horizon existed follows learn()'s budget, as it did
-    alpha_prime_horizon: int | None = None
+    alpha_prime_horizon: int | None
     ratio_clip: tuple[float, float]
     n_ratio_samples: int
     forward_kl_gradient: str
@@ -143,16 +142,57 @@ class MeSOMixin:
         super().__init_subclass__(**kwargs)
         persistence.register_meso_class(cls, cls._parent_algorithm().__name__)
 
-    def _set_meso_parameters(self, constructor_arguments: dict[str, Any]) -> None:
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        # Python's TypeError for an unknown keyword comes before ``__init__`` runs: this one names the closest
+        # parameter too (MeSO's or the parent algorithm's)
+        error = parameters.unexpected_keyword_error(cls.__init__, kwargs)
+        if error is not None:
+            raise error
+        return super().__new__(cls)
+
+    def _set_meso_parameters(
+        self,
+        *,
+        beta: float,
+        alpha_prime_weight: float,
+        alpha_prime_schedule: str | Schedule,
+        alpha_prime_horizon: int | None,
+        ratio_clip: tuple[float, float],
+        n_ratio_samples: int,
+        forward_kl_gradient: str,
+    ) -> None:
         """
-        Check and store MeSO's parameters among a constructor's arguments (``locals()``), before the parent's
-        constructor runs: bad input fails before any env is built.
+        Check and store MeSO's objective parameters, before the parent's constructor runs: bad input fails before
+        any env is built. Each is checked by its entry in :data:`~sb3_meso.common.parameters.PARAMETER_CHECKS`.
+
+        :param beta: weight of the forward KL in the actor loss, read by :meth:`_actor_loss`
+        :param alpha_prime_weight: ``w`` in ``alpha' = alpha * w * schedule(p)``, read by :meth:`alpha_prime_factor`
+        :param alpha_prime_schedule: the schedule of ``alpha'``, read by :meth:`alpha_prime_factor`
+        :param alpha_prime_horizon: the schedule's horizon ``T``, read by :meth:`alpha_prime_factor`
+        :param ratio_clip: the importance ratio's bounds, read by :meth:`_actor_loss`
+        :param n_ratio_samples: the actions per state of the ratio, read by :meth:`_draw_noise`
+        :param forward_kl_gradient: how the forward-KL term is differentiated, read by :meth:`_actor_loss`
         """
-        meso_arguments = {name: value for name, value in constructor_arguments.items() if name in parameters.PARAMETER_CHECKS}
-        for name, value in parameters.checked_parameters(meso_arguments).items():
-            setattr(self, name, value)
+        self.beta = parameters.checked("beta", beta)
+        self.alpha_prime_weight = parameters.checked("alpha_prime_weight", alpha_prime_weight)
+        self.alpha_prime_schedule = parameters.checked("alpha_prime_schedule", alpha_prime_schedule)
+        self.alpha_prime_horizon = parameters.checked("alpha_prime_horizon", alpha_prime_horizon)
+        self.ratio_clip = parameters.checked("ratio_clip", ratio_clip)
+        self.n_ratio_samples = parameters.checked("n_ratio_samples", n_ratio_samples)
+        self.forward_kl_gradient = parameters.checked("forward_kl_gradient", forward_kl_gradient)
+        parameters.warn_if_ratio_is_one(self.n_ratio_samples, self.beta)
         # Saved with the model, so that ``load`` can tell MeSO on SAC from MeSO on TQC or CrossQ
         self.meso_parent_algorithm = self._parent_algorithm().__name__
+
+    def _set_update_options(self, *, compile_update: bool | None, bf16_matmul: bool) -> None:
+        """
+        Check and store how the gradient step runs, for a class that offers a compiled and a bf16 step.
+
+        :param compile_update: whether the losses run through ``torch.compile`` (``None``: the device decides)
+        :param bf16_matmul: whether the losses' matrix products run in bf16
+        """
+        self.compile_update = parameters.checked("compile_update", compile_update)
+        self.bf16_matmul = parameters.checked("bf16_matmul", bf16_matmul)
 
     @classmethod
     def _parent_algorithm(cls) -> type:
@@ -172,7 +212,7 @@ class MeSOMixin:
     def _setup_model(self) -> None:
         super()._setup_model()  # type: ignore[misc]
         # ``load`` restores attributes from JSON, where the ``ratio_clip`` tuple became a list.
-        self.ratio_clip = parameters.PARAMETER_CHECKS["ratio_clip"]("ratio_clip", self.ratio_clip)
+        self.ratio_clip = parameters.checked("ratio_clip", self.ratio_clip)
         if self.bf16_matmul:
             compilation.check_bf16_matmul(self.device)
         self._compiled_critic_loss = self._compiled_actor_loss = None
@@ -206,9 +246,9 @@ class MeSOMixin:
         **kwargs: Any,
     ) -> SelfMeSOAlgorithm:
         """
-        SB3's ``load``, for a model that a MeSO class saved (another algorithm's zip raises ``ValueError``). A model
-        saved before ``forward_kl_gradient`` existed was trained with the ``"pathwise"`` reading, so it loads with
-        that reading, and a warning says so.
+        SB3's ``load``, for a model that a MeSO class saved (another algorithm's zip raises ``ValueError``). A zip
+        that records no ``forward_kl_gradient`` (only pre-release development versions of this package wrote such
+        zips, and they all trained with ``"pathwise"``) loads with ``"pathwise"``, and a warning says so.
         """
         kwargs = persistence.load_kwargs(path, cls.__name__, cls._parent_algorithm().__name__, kwargs)
         return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)  # type: ignore[misc]

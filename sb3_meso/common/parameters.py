@@ -1,12 +1,14 @@
 """
 MeSO's own constructor arguments: one table of checks, read both by the constructors (bad input fails before any
 environment is built) and by ``check_parameters`` (``sb3-meso compare`` runs it on a grid's hyperparameters
-before any run starts).
+before any run starts); and the constructors' answer to a mistyped keyword.
 """
 
+import difflib
+import inspect
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -137,23 +139,70 @@ PARAMETER_CHECKS: dict[str, Callable[[str, Any], Any]] = {
 }
 
 
-def checked_parameters(parameters: dict[str, Any]) -> dict[str, Any]:
+def checked(name: str, value: Any) -> Any:
     """
-    ``parameters`` (MeSO's own arguments, by name) as they are stored, or ``ValueError`` at the first bad value.
-    Warns where valid values do not give the paper's objective.
+    One of MeSO's arguments as it is stored, checked by its entry in :data:`PARAMETER_CHECKS`.
+
+    :param name: the argument's name
+    :param value: its value
+    :return: the value to store (``ratio_clip`` as a tuple of floats, ``alpha_prime_horizon`` as an int, ...)
+    :raise ValueError: the value is not one the argument takes
     """
-    checked = {name: PARAMETER_CHECKS[name](name, value) for name, value in parameters.items()}
-    # With beta = 0 the ratio does not enter the loss, so there is nothing to warn about.
-    if checked.get("n_ratio_samples") == 1 and checked.get("beta", 0.0) > 0:
+    return PARAMETER_CHECKS[name](name, value)
+
+
+def warn_if_ratio_is_one(n_ratio_samples: int, beta: float) -> None:
+    """
+    Warn where valid values do not give the paper's objective: one sample cannot estimate ``log Z(s)``. With
+    ``beta = 0`` the ratio does not enter the loss, so there is nothing to warn about.
+
+    :param n_ratio_samples: the checked ``n_ratio_samples``
+    :param beta: the checked ``beta``
+    """
+    if n_ratio_samples == 1 and beta > 0:
         warnings.warn(
             "MeSO: n_ratio_samples=1 cannot estimate log Z(s), so the importance ratio pi_Q/pi is always 1. Under "
             "forward_kl_gradient='score' (the default) the forward-KL term then has zero expected gradient and only "
             "adds noise; under 'pathwise' it scales the entropy bonus to alpha (1 - beta). Use n_ratio_samples >= 2 "
             "for the paper's objective.",
             UserWarning,
+            # warn <- this function <- MeSOMixin._set_meso_parameters <- the constructor <- the caller
             stacklevel=4,
         )
-    return checked
+
+
+def keyword_names(function: Callable[..., Any]) -> list[str] | None:
+    """
+    The names ``function`` can be called with as keywords, or ``None`` where it takes any (``**kwargs``).
+
+    :param function: a function, a class (its constructor's parameters) or a class's ``__init__``
+    :return: the names, in the signature's order (``self`` left out)
+    """
+    parameters = inspect.signature(function).parameters.values()
+    if any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in parameters):
+        return None
+    keywords = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return [parameter.name for parameter in parameters if parameter.kind in keywords and parameter.name != "self"]
+
+
+def unexpected_keyword_error(constructor: Callable[..., Any], keywords: Iterable[str]) -> TypeError | None:
+    """
+    Python's own ``TypeError`` for the first of ``keywords`` that ``constructor`` does not take, with the closest
+    name it does take (``MeSO.__init__() got an unexpected keyword argument 'bta'; did you mean 'beta'?``).
+
+    :param constructor: a class's ``__init__``
+    :param keywords: the names of the keyword arguments it is called with, in the call's order
+    :return: the error, or ``None`` where it takes them all (or any keyword, through ``**kwargs``)
+    """
+    names = keyword_names(constructor)
+    if names is None:
+        return None
+    for keyword in keywords:
+        if keyword not in names:
+            close = difflib.get_close_matches(keyword, names, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            return TypeError(f"{constructor.__qualname__}() got an unexpected keyword argument {keyword!r}{hint}")
+    return None
 
 
 def parameter_errors(parameters: dict[str, Any]) -> list[str]:
@@ -162,7 +211,7 @@ def parameter_errors(parameters: dict[str, Any]) -> list[str]:
     for name, value in parameters.items():
         if name in PARAMETER_CHECKS:
             try:
-                PARAMETER_CHECKS[name](name, value)
+                checked(name, value)
             except ValueError as error:
                 errors.append(str(error))
     return errors

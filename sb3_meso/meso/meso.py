@@ -91,9 +91,10 @@ class MeSO(MeSOMixin, SAC):
         same distribution). With ``K = 1`` the ratio is always 1 (a warning says so). Must be an int >= 1.
     :param forward_kl_gradient: how the forward-KL term of Eq. (16) is differentiated: ``"score"`` (the paper,
         default) takes the gradient of ``log pi_phi(a|s)`` at the fixed sampled action, through the Gaussian's
-        mean and std only; ``"pathwise"`` (an ablation, this project's first reading) differentiates it through
-        the reparameterised action too, which only scales the entropy bonus to ``alpha (1 - beta w)``.
-        Both give the same loss value. See ``docs/algorithm.md``.
+        mean and std only; ``"pathwise"`` (an ablation, not the paper's objective) differentiates it through the
+        reparameterised action as well, as SAC differentiates its own ``log pi`` term. For a Gaussian policy that
+        only scales the entropy bonus down to ``alpha (1 - beta w)``: MeSO then behaves as SAC with a smaller
+        entropy weight. Both give the same loss value. See ``docs/algorithm.md``.
     :param compile_update: run the critic and actor losses through ``torch.compile`` (forward and backward
         passes; the optimizer steps and random draws stay eager, so the numbers are the eager step's within
         float32 rounding). ``None`` (default) means ``True`` on the CPU unless the environment variable
@@ -165,7 +166,16 @@ class MeSO(MeSOMixin, SAC):
         _init_setup_model: bool = True,
     ):
         # Validated before SAC's constructor so that a bad value fails before any environment is built.
-        self._set_meso_parameters(locals())
+        self._set_meso_parameters(
+            beta=beta,
+            alpha_prime_weight=alpha_prime_weight,
+            alpha_prime_schedule=alpha_prime_schedule,
+            alpha_prime_horizon=alpha_prime_horizon,
+            ratio_clip=ratio_clip,
+            n_ratio_samples=n_ratio_samples,
+            forward_kl_gradient=forward_kl_gradient,
+        )
+        self._set_update_options(compile_update=compile_update, bf16_matmul=bf16_matmul)
         super().__init__(
             policy,
             env,

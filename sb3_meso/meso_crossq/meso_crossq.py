@@ -112,7 +112,15 @@ class MeSOCrossQ(MeSOMixin, CrossQ):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        self._set_meso_parameters(locals())
+        self._set_meso_parameters(
+            beta=beta,
+            alpha_prime_weight=alpha_prime_weight,
+            alpha_prime_schedule=alpha_prime_schedule,
+            alpha_prime_horizon=alpha_prime_horizon,
+            ratio_clip=ratio_clip,
+            n_ratio_samples=n_ratio_samples,
+            forward_kl_gradient=forward_kl_gradient,
+        )
         super().__init__(
             policy,
             env,

@@ -115,7 +115,16 @@ class MeSOTQC(MeSOMixin, TQC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        self._set_meso_parameters(locals())
+        self._set_meso_parameters(
+            beta=beta,
+            alpha_prime_weight=alpha_prime_weight,
+            alpha_prime_schedule=alpha_prime_schedule,
+            alpha_prime_horizon=alpha_prime_horizon,
+            ratio_clip=ratio_clip,
+            n_ratio_samples=n_ratio_samples,
+            forward_kl_gradient=forward_kl_gradient,
+        )
+        self._set_update_options(compile_update=compile_update, bf16_matmul=bf16_matmul)
         super().__init__(
             policy,
             env,
