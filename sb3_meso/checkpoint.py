@@ -40,6 +40,7 @@ import json
 import os
 import pickle
 import random
+import re
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -54,11 +55,19 @@ from stable_baselines3.common.distributions import StateDependentNoiseDistributi
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-CHECKPOINT_FORMAT = 2
+from sb3_meso.files import TEMPORARY_SUFFIX, links_below, sync_folder, write_file
+
+CHECKPOINT_FORMAT = 3
 MANIFEST_FILE = "manifest.json"
 MODEL_FILE = "model.zip"
 STATE_FILE = "state.pkl"
+# The files every checkpoint holds besides its manifest, fixed by the format: a manifest that lists others is refused
+REQUIRED_FILES = (MODEL_FILE, STATE_FILE)
 CHUNKS_DIR = "replay_buffer"
+# A replay-buffer chunk's name: the step of the checkpoint that wrote it, and no path
+_CHUNK_NAME = re.compile(r"chunk_([0-9]{12})\.npz")
+# Beside the checkpoints: the SHA-256 of each checkpoint's manifest, so that an edited manifest does not verify
+MANIFESTS_FILE = "manifests.json"
 # Beside the checkpoints: every resume of the run so far, and the last step the run is known to have reached
 RESUMES_FILE = "resumes.json"
 REACHED_FILE = "reached"
@@ -125,24 +134,6 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: file.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    descriptor = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)
-
-
-def _write_durably(path: Path, data: bytes) -> None:
-    """``data`` into ``path`` through a staging file, fsynced, renamed into place."""
-    staging = path.with_name(path.name + _STAGING_SUFFIX)
-    with open(staging, "wb") as file:
-        file.write(data)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(staging, path)
 
 
 def _file_record(path: Path) -> dict[str, Any]:
@@ -356,20 +347,154 @@ def _latest_checkpoint(save_path: str | os.PathLike) -> Path:
     return checkpoints[-1]
 
 
-def _verified_manifest(checkpoint: Path) -> dict[str, Any]:
-    """The checkpoint's manifest, after every file it names was found with its recorded size and hash."""
+def refuse_links(save_path: str | os.PathLike) -> None:
+    """
+    Refuse a checkpoint folder with a symbolic link anywhere below it (a checkpoint, a file of one, ``reached``,
+    ``replay_buffer``, a chunk): a resume would read through it, and the next checkpoint would write or delete through
+    it, out of the folder. The link is named, never deleted. ``save_path`` itself may be a link (the caller chose it).
+
+    :param save_path: the folder of a run's checkpoints (none found if it does not exist)
+    :raise CheckpointError: naming the first link found
+    """
+    links = links_below(Path(save_path)) if Path(save_path).is_dir() else []
+    if links:
+        raise CheckpointError(_link_refusal(links[0]))
+
+
+def _link_refusal(path: Path) -> str:
+    return (
+        f"{path} is a symbolic link (to {os.readlink(path)}): checkpoints are not read, written or deleted through "
+        "links; replace it by a real file or folder"
+    )
+
+
+def _manifest_hashes(save_path: Path) -> dict[str, str]:
+    """
+    The SHA-256 of each checkpoint's manifest, by checkpoint name, as recorded beside the checkpoints.
+
+    :raise CheckpointError: the record is missing or unreadable
+    """
+    path = save_path / MANIFESTS_FILE
     try:
-        manifest = json.loads((checkpoint / MANIFEST_FILE).read_text())
-        files = {checkpoint / name: record for name, record in manifest["files"].items()}
-        files |= {checkpoint.parent / CHUNKS_DIR / chunk["name"]: chunk for chunk in manifest["replay_buffer"]["chunks"]}
-    except (OSError, ValueError, KeyError, TypeError) as error:
+        hashes = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise CheckpointError(f"{path} is missing or unreadable ({type(error).__name__}: {error})") from error
+    if not isinstance(hashes, dict) or not all(isinstance(value, str) for value in hashes.values()):
+        raise CheckpointError(f"{path} is not a record of manifest hashes ({{checkpoint name: SHA-256}})")
+    return hashes
+
+
+def _verified_manifest(checkpoint: Path) -> dict[str, Any]:
+    """
+    The checkpoint's manifest, verified whole before anything else of the checkpoint is read: its SHA-256 is the one
+    recorded in :data:`MANIFESTS_FILE` beside the checkpoints (an edit must change both consistently), it lists
+    exactly :data:`REQUIRED_FILES`, its replay-buffer chain is consistent (:func:`_chain_problems`), and every file
+    it names, each chunk included, has its recorded size and SHA-256.
+    """
+    try:
+        data = (checkpoint / MANIFEST_FILE).read_bytes()
+    except OSError as error:
         raise CheckpointError(f"{checkpoint} has no readable manifest ({type(error).__name__}: {error})") from error
+    try:
+        manifest = json.loads(data)
+    except ValueError:
+        manifest = None
+    if isinstance(manifest, dict) and manifest.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{checkpoint} has checkpoint format {manifest.get('format')}, not {CHECKPOINT_FORMAT}")
+    if _manifest_hashes(checkpoint.parent).get(checkpoint.name) != hashlib.sha256(data).hexdigest():
+        raise CheckpointError(
+            f"{checkpoint} is damaged: its {MANIFEST_FILE} is not the one recorded in "
+            f"{checkpoint.parent / MANIFESTS_FILE} (edited, or not written with this checkpoint)"
+        )
+    try:
+        problems = _manifest_problems(manifest)
+    except (ValueError, KeyError, TypeError, AttributeError) as error:
+        problems = [f"its {MANIFEST_FILE} is malformed ({type(error).__name__}: {error})"]
+    if problems:
+        raise CheckpointError(f"{checkpoint} is damaged: {'; '.join(problems)}")
+    files = {checkpoint / name: record for name, record in manifest["files"].items()}
+    files |= {checkpoint.parent / CHUNKS_DIR / chunk["name"]: chunk for chunk in manifest["replay_buffer"]["chunks"]}
     for path, record in files.items():
         if not path.is_file() or _file_record(path) != {"bytes": record["bytes"], "sha256": record["sha256"]}:
             raise CheckpointError(f"{checkpoint} is damaged: {path.name} is missing or differs from its record")
-    if manifest.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{checkpoint} has checkpoint format {manifest.get('format')}, not {CHECKPOINT_FORMAT}")
     return manifest
+
+
+def _manifest_problems(manifest: Any) -> list[str]:
+    """Why ``manifest`` is not one this format writes: its files, its counters, its replay-buffer chain."""
+    if not isinstance(manifest, dict):
+        return [f"its {MANIFEST_FILE} is not a JSON object"]
+    found = []
+    listed = set(manifest["files"])
+    if listed != set(REQUIRED_FILES):
+        missing, other = sorted(set(REQUIRED_FILES) - listed), sorted(listed - set(REQUIRED_FILES))
+        found.append(
+            f"its {MANIFEST_FILE} lists the files {sorted(listed)}, not {list(REQUIRED_FILES)} "
+            f"(missing: {missing}, not of the format: {other})"
+        )
+    for name, record in manifest["files"].items():
+        if not (isinstance(record, dict) and type(record.get("bytes")) is int and isinstance(record.get("sha256"), str)):
+            found.append(f"the record of {name!r:.60} is not a file record")
+    step, n_envs = manifest["num_timesteps"], manifest["identity"]["n_envs"]
+    if type(step) is not int or step < 0 or type(n_envs) is not int or n_envs < 1:
+        return [*found, f"num_timesteps {step!r:.20} or n_envs {n_envs!r:.20} is not a count"]
+    return found + _chain_problems(manifest["replay_buffer"], step, n_envs)
+
+
+def _chain_problems(meta: dict[str, Any], step: int, n_envs: int) -> list[str]:
+    """
+    Why the replay buffer's chain of chunks does not add up to its recorded ``pos`` and ``full``. The chain is what
+    :meth:`ExactCheckpointCallback._save_buffer_chunk` writes: a snapshot of the filled rows (all ``buffer_size`` of
+    them when full, else the rows below ``pos``), then, at each later checkpoint, the rows added since the previous
+    one (one per ``n_envs`` steps) and the row at ``pos``, each chunk named by its checkpoint's step, the last by this
+    checkpoint's, each recording ``pos`` after it.
+
+    :param meta: the manifest's ``replay_buffer``
+    :param step: the checkpoint's step
+    :param n_envs: the run's number of envs
+    """
+    chunks = meta["chunks"]
+    if not chunks:
+        # A model without a replay buffer (on-policy)
+        return [] if set(meta) == {"chunks"} else ["a replay buffer's position is recorded without any chunk"]
+    size, pos, full = meta["buffer_size"], None, False
+    if type(size) is not int or size < 1:
+        return [f"the replay buffer's size is {size!r:.20}"]
+    steps = []
+    for chunk in chunks:
+        name = chunk["name"]
+        match = _CHUNK_NAME.fullmatch(name) if isinstance(name, str) else None
+        if match is None:
+            return [f"a chunk is named {name!r:.60}, not chunk_<step>.npz in {CHUNKS_DIR}/"]
+        steps.append(int(match.group(1)))
+        rows, chunk_pos = chunk["rows"], chunk["pos"]
+        if type(rows) is not int or type(chunk_pos) is not int or not 0 <= chunk_pos < size:
+            return [f"chunk {name} records {rows!r:.20} rows and position {chunk_pos!r:.20}"]
+        if pos is None:
+            # The snapshot: every row when the buffer is full, else the rows below its position
+            full = rows == size
+            if rows > size or (not full and chunk_pos != rows):
+                return [f"chunk {name} holds {rows} rows: no snapshot of a buffer of {size} at position {chunk_pos} does"]
+        else:
+            added = (steps[-1] - steps[-2]) // n_envs
+            if steps[-1] <= steps[-2] or rows != added + 1:
+                return [
+                    f"chunk {name} holds {rows} rows, not the {added + 1} of the {steps[-1] - steps[-2]} steps since the "
+                    f"chunk before it, {chunks[len(steps) - 2]['name']} (a row a step, and the row at the position): "
+                    "a chunk left out?"
+                ]
+            full = full or pos + added >= size
+            if chunk_pos != (pos + added) % size:
+                return [f"chunk {name} records position {chunk_pos}, the chain before it gives {(pos + added) % size}"]
+        pos = chunk_pos
+    if steps[-1] != step:
+        return [f"the last chunk ({chunks[-1]['name']}) is not the one of step {step}, which wrote it (a chunk left out?)"]
+    if meta["pos"] != pos or meta["full"] is not full:
+        return [
+            f"the replay buffer is recorded at position {meta['pos']!r:.20} (full: {meta['full']!r:.10}), its chunks "
+            f"add up to position {pos} (full: {full})"
+        ]
+    return []
 
 
 class ExactCheckpointCallback(BaseCallback):
@@ -418,6 +543,7 @@ class ExactCheckpointCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         _record_draws(self.model)
+        refuse_links(self.save_path)
         if self._saved_timesteps is None and checkpoint_dirs(self.save_path):
             # A new run would replace them with its own: the run they belong to could no longer be resumed
             raise CheckpointError(
@@ -454,7 +580,16 @@ class ExactCheckpointCallback(BaseCallback):
     def _on_step(self) -> bool:
         # Where the run got to, for the next resume to say how many steps it runs again (a kill leaves no other trace)
         if self.num_timesteps % REACHED_EVERY < self.model.n_envs and self.save_path.is_dir():
-            (self.save_path / REACHED_FILE).write_text(str(self.num_timesteps))
+            reached = self.save_path / REACHED_FILE
+            try:
+                # O_NOFOLLOW: a link planted there since the last check is refused, not written through
+                descriptor = os.open(reached, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o666)
+            except OSError as error:
+                if reached.is_symlink():
+                    raise CheckpointError(_link_refusal(reached)) from error
+                raise
+            with os.fdopen(descriptor, "w") as file:
+                file.write(str(self.num_timesteps))
         return True
 
     def _on_training_end(self) -> None:
@@ -467,16 +602,19 @@ class ExactCheckpointCallback(BaseCallback):
         """
         Write a checkpoint of the run now (at a rollout start), then remove the previous one.
 
-        :raise CheckpointError: the checkpoint could not be written (a full disk, say); the previous one is intact
+        :raise CheckpointError: the checkpoint could not be written (a full disk, say), or a link below the folder
+            (:func:`refuse_links`) stops it; the previous one is intact
         """
+        refuse_links(self.save_path)
         chain = (list(self._chunks), self._saved_pos)
         try:
             return self._save()
         except OSError as error:
             self._chunks, self._saved_pos = chain
-            for leftover in [*self.save_path.glob(f"*{_STAGING_SUFFIX}"), *self.save_path.glob(f"*/*{_STAGING_SUFFIX}")]:
+            # The failed write's staging folder (its files' temporary names are removed by write_file)
+            for leftover in self.save_path.glob(f"*{_STAGING_SUFFIX}"):
                 with contextlib.suppress(OSError):
-                    shutil.rmtree(leftover) if leftover.is_dir() else leftover.unlink()
+                    shutil.rmtree(leftover)
             previous = checkpoint_dirs(self.save_path)
             kept = f"the previous checkpoint ({previous[-1]}) is intact" if previous else "there is no earlier checkpoint"
             raise CheckpointError(
@@ -489,7 +627,8 @@ class ExactCheckpointCallback(BaseCallback):
         self.save_path.mkdir(parents=True, exist_ok=True)
         chunks_dir = self.save_path / CHUNKS_DIR
         chunks_dir.mkdir(exist_ok=True)
-        for leftover in self.save_path.glob(f"*{_STAGING_SUFFIX}"):
+        # What a kill left: a staging folder, a temporary file of write_file (a chunk's goes with the unneeded chunks)
+        for leftover in [*self.save_path.glob(f"*{_STAGING_SUFFIX}"), *self.save_path.glob(f".*{TEMPORARY_SUFFIX}")]:
             shutil.rmtree(leftover) if leftover.is_dir() else leftover.unlink()
 
         buffer_meta = None
@@ -516,24 +655,34 @@ class ExactCheckpointCallback(BaseCallback):
                 "excluded": dict(logger.name_to_excluded),
             },
         }
-        _write_durably(staging / STATE_FILE, pickle.dumps(state))
+        write_file(staging / STATE_FILE, pickle.dumps(state))
         manifest = {
             "format": CHECKPOINT_FORMAT,
             "num_timesteps": model.num_timesteps,
             "total_timesteps": model._total_timesteps,
             "checkpoint_freq": self.checkpoint_freq,
             "identity": _identity(model),
-            "files": {name: _file_record(staging / name) for name in (MODEL_FILE, STATE_FILE)},
+            "files": {name: _file_record(staging / name) for name in REQUIRED_FILES},
             "replay_buffer": buffer_meta or {"chunks": []},
         }
-        _write_durably(staging / MANIFEST_FILE, json.dumps(manifest, indent=1).encode())
-        _fsync_dir(staging)
+        manifest_data = json.dumps(manifest, indent=1).encode()
+        write_file(staging / MANIFEST_FILE, manifest_data)
+        sync_folder(staging)
+        # The manifest's hash is recorded before the checkpoint is in place, beside the previous one's: whenever a
+        # kill comes, the latest complete checkpoint's is there
+        try:
+            hashes = _manifest_hashes(self.save_path)
+        except CheckpointError:  # none yet, or a damaged record, whose checkpoint this one replaces
+            hashes = {}
+        manifest_hash = hashlib.sha256(manifest_data).hexdigest()
+        self._write_manifest_hashes({**hashes, final.name: manifest_hash})
         os.replace(staging, final)
-        _fsync_dir(self.save_path)
+        sync_folder(self.save_path)
         # Only now that the new checkpoint is complete: the previous ones, and the chunks no checkpoint needs
         for old in checkpoint_dirs(self.save_path):
             if old != final:
                 shutil.rmtree(old)
+        self._write_manifest_hashes({final.name: manifest_hash})
         needed = {chunk["name"] for chunk in self._chunks}
         for chunk_file in chunks_dir.iterdir():
             if chunk_file.name not in needed:
@@ -542,6 +691,10 @@ class ExactCheckpointCallback(BaseCallback):
         if self.verbose:
             print(f"checkpoint at step {model.num_timesteps}: {final}")
         return final
+
+    def _write_manifest_hashes(self, hashes: dict[str, str]) -> None:
+        write_file(self.save_path / MANIFESTS_FILE, json.dumps(hashes, indent=1).encode())
+        sync_folder(self.save_path)
 
     def _save_buffer_chunk(self, buffer: ReplayBuffer, chunks_dir: Path) -> dict[str, Any]:
         """Write the rows added since the previous checkpoint (or all of them) as a new chunk of the chain."""
@@ -560,10 +713,10 @@ class ExactCheckpointCallback(BaseCallback):
             rows = (self._saved_pos + np.arange(added + 1)) % size
         # Named by the checkpoint's step, which no other checkpoint of the run has
         path = chunks_dir / f"chunk_{self.model.num_timesteps:012d}.npz"
-        _write_durably(path, _buffer_chunk(buffer, rows))
-        self._chunks.append({"name": path.name, "rows": len(rows), **_file_record(path)})
+        write_file(path, _buffer_chunk(buffer, rows))
+        self._chunks.append({"name": path.name, "rows": len(rows), "pos": buffer.pos, **_file_record(path)})
         self._saved_pos = buffer.pos
-        return {"chunks": list(self._chunks), "pos": buffer.pos, "full": buffer.full}
+        return {"chunks": list(self._chunks), "pos": buffer.pos, "full": buffer.full, "buffer_size": size}
 
 
 def load_checkpoint(
@@ -591,6 +744,7 @@ def load_checkpoint(
         the run's ``checkpoint_freq`` unless it is set anew)
     :raise CheckpointError: no usable checkpoint, or one of another run or version
     """
+    refuse_links(save_path)
     checkpoint = _latest_checkpoint(save_path)
     manifest = _verified_manifest(checkpoint)
     identity = manifest["identity"]
@@ -613,6 +767,13 @@ def load_checkpoint(
     # ``action_space.sample()`` advance the env's generator, as they did
     model.action_space = model.get_env().action_space
     model.observation_space = model.get_env().observation_space
+    buffer_meta = manifest["replay_buffer"]
+    buffer = getattr(model, "replay_buffer", None)
+    if (buffer.buffer_size if buffer is not None else None) != buffer_meta.get("buffer_size"):
+        raise CheckpointError(
+            f"{checkpoint} is damaged: it records a replay buffer of {buffer_meta.get('buffer_size')} rows, its model "
+            f"has {'none' if buffer is None else buffer.buffer_size}"
+        )
     with open(checkpoint / STATE_FILE, "rb") as file:
         state = pickle.load(file)
 
@@ -623,8 +784,6 @@ def load_checkpoint(
     for stateful, callback_state in zip(callbacks_with_state, state["callbacks"], strict=True):
         stateful.restore_checkpoint_state(callback_state)
     callback = ExactCheckpointCallback(save_path, manifest["checkpoint_freq"], callbacks_with_state)
-    buffer_meta = manifest["replay_buffer"]
-    buffer = getattr(model, "replay_buffer", None)
     if buffer is not None:
         _check_buffer(buffer)
         for chunk in buffer_meta["chunks"]:
@@ -664,7 +823,7 @@ def _record_resume(save_path: Path, from_step: int, versions_changed: dict[str, 
             "versions_changed": versions_changed,
         }
     )
-    _write_durably(resumes_path, json.dumps(resumes, indent=1).encode())
+    write_file(resumes_path, json.dumps(resumes, indent=1).encode())
     return resumes
 
 

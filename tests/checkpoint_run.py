@@ -34,7 +34,7 @@ class KillAt(BaseCallback):
 def kill_in_save(nth_save: int) -> None:
     """SIGKILL in the middle of the ``nth_save``-th checkpoint written by this process, after its model file."""
     calls = {"n": 0}
-    write = checkpoint_module._write_durably
+    write = checkpoint_module.write_file
 
     def write_then_maybe_die(path, data):
         write(path, data)
@@ -43,7 +43,7 @@ def kill_in_save(nth_save: int) -> None:
             if calls["n"] == nth_save:
                 os.kill(os.getpid(), signal.SIGKILL)
 
-    checkpoint_module._write_durably = write_then_maybe_die
+    checkpoint_module.write_file = write_then_maybe_die
 
 
 def main() -> None:

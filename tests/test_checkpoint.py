@@ -2,7 +2,9 @@
 
 import copy
 import errno
+import hashlib
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -317,7 +319,7 @@ def test_a_checkpoint_of_other_code_is_refused_unless_allowed(tmp_path, monkeypa
 
 def test_a_full_disk_while_checkpointing_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
     full = uninterrupted("meso", "Pendulum-v1", tmp_path)
-    write = checkpoint_module._write_durably
+    write = checkpoint_module.write_file
     state_writes = {"n": 0}
 
     def disk_full_at_the_third_state(path, data):
@@ -327,7 +329,7 @@ def test_a_full_disk_while_checkpointing_keeps_the_previous_checkpoint(tmp_path,
                 raise OSError(errno.ENOSPC, "No space left on device", str(path))
         write(path, data)
 
-    monkeypatch.setattr(checkpoint_module, "_write_durably", disk_full_at_the_third_state)
+    monkeypatch.setattr(checkpoint_module, "write_file", disk_full_at_the_third_state)
     model = new_model("meso", "Pendulum-v1")
     with pytest.raises(CheckpointError, match=r"at step 200 .*No space left on device.*checkpoint_100\) is intact"):
         model.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
@@ -344,3 +346,160 @@ def test_a_new_run_does_not_overwrite_the_checkpoints_of_another(tmp_path):
     with pytest.raises(CheckpointError, match="holds the checkpoints of another run"):
         new_model("meso", "Pendulum-v1").learn(150, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
     assert {path: path.read_bytes() for path in (tmp_path / "run").rglob("*") if path.is_file()} == before
+
+
+# --- issue 38: the manifest verified whole, links refused ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def killed_at_550(tmp_path_factory) -> Path:
+    """The checkpoints of a MeSO run killed at step 550 (its latest at step 500: chunks of steps 0, 100, ..., 500)."""
+    save_path = tmp_path_factory.mktemp("killed") / "run"
+    model = new_model("meso", "Pendulum-v1")
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(TOTAL + 200, callback=[ExactCheckpointCallback(save_path, FREQ), Crash(550)])
+    return save_path
+
+
+@pytest.fixture
+def killed_run(killed_at_550, tmp_path) -> Path:
+    """A copy of :func:`killed_at_550`'s checkpoints, in its own folder (below ``tmp_path/outside``: a file there is
+    outside the checkpoints)."""
+    save_path = tmp_path / "inside" / "run"
+    shutil.copytree(killed_at_550, save_path)
+    (tmp_path / "outside").mkdir()
+    return save_path
+
+
+def edit_manifest(save_path: Path, edit, rehash: bool) -> None:
+    """Edit the latest checkpoint's manifest as a person would; ``rehash``: and its recorded hash to match."""
+    manifest_path = checkpoint_dirs(save_path)[-1] / checkpoint_module.MANIFEST_FILE
+    manifest = json.loads(manifest_path.read_text())
+    edit(manifest, save_path)
+    manifest_path.write_text(json.dumps(manifest, indent=1))
+    if rehash:
+        record = save_path / checkpoint_module.MANIFESTS_FILE
+        digest = hashlib.sha256(manifest_path.read_bytes()).hexdigest()
+        record.write_text(json.dumps({manifest_path.parent.name: digest}))
+
+
+def set_pos(manifest, save_path):
+    assert manifest["replay_buffer"]["pos"] == 500
+    manifest["replay_buffer"]["pos"] = 400
+
+
+def set_full(manifest, save_path):
+    manifest["replay_buffer"]["full"] = True
+
+
+def drop_a_chunk(manifest, save_path):
+    chunks = manifest["replay_buffer"]["chunks"]
+    dropped = chunks.pop(2)
+    (save_path / "replay_buffer" / dropped["name"]).unlink()
+
+
+def leave_out(name):
+    def edit(manifest, save_path):
+        del manifest["files"][name]
+
+    return edit
+
+
+def chunk_outside(manifest, save_path):
+    """The last chunk's entry names ``../../x.npz``, a copy of it two folders up."""
+    chunk = manifest["replay_buffer"]["chunks"][-1]
+    shutil.copy(save_path / "replay_buffer" / chunk["name"], save_path.parent / "x.npz")
+    chunk["name"] = "../../x.npz"
+
+
+TAMPERING = {
+    "pos 500 to 400": (set_pos, r"recorded at position 400 \(full: False\), its chunks add up to position 500"),
+    "full true": (set_full, r"\(full: True\), its chunks add up to position 500 \(full: False\)"),
+    "a chunk dropped with its file": (drop_a_chunk, r"holds 101 rows, not the 201 of the 200 steps since the chunk before it"),
+    "state.pkl left out": (leave_out("state.pkl"), r"lists the files \['model.zip'\].*missing: \['state.pkl'\]"),
+    "model.zip left out": (leave_out("model.zip"), r"lists the files \['state.pkl'\].*missing: \['model.zip'\]"),
+    "chunk ../../x.npz": (chunk_outside, r"a chunk is named '../../x.npz', not chunk_<step>.npz"),
+}
+
+
+@pytest.mark.parametrize("rehash", [False, True], ids=["manifest edited", "manifest and its hash edited"])
+@pytest.mark.parametrize("tampering", list(TAMPERING))
+def test_an_edited_manifest_is_refused(killed_run, tampering, rehash):
+    """
+    Each edit the issue lists: alone, the manifest no longer matches the hash recorded beside the checkpoints; with
+    the hash edited too, the manifest is refused for what it says (its files, its chunks, its buffer position).
+    """
+    edit, message = TAMPERING[tampering]
+    edit_manifest(killed_run, edit, rehash)
+    expected = message if rehash else "manifest.json is not the one recorded in .*manifests.json"
+    with pytest.raises(CheckpointError, match=rf"checkpoint_500 is damaged: .*{expected}"):
+        load_checkpoint(killed_run, MeSO, new_env("Pendulum-v1"))
+
+
+def test_the_manifest_s_hash_is_recorded_for_the_latest_checkpoint_whenever_a_kill_comes(killed_run):
+    """The record names the latest complete checkpoint only, and an unedited checkpoint resumes."""
+    record = json.loads((killed_run / checkpoint_module.MANIFESTS_FILE).read_text())
+    latest = checkpoint_dirs(killed_run)[-1]
+    assert record == {latest.name: hashlib.sha256((latest / "manifest.json").read_bytes()).hexdigest()}
+    model, _ = load_checkpoint(killed_run, MeSO, new_env("Pendulum-v1"))
+    assert model.num_timesteps == 500 and model.replay_buffer.pos == 500
+
+
+def keep_me(path: Path) -> Path:
+    path.write_text("keep me")
+    return path
+
+
+def test_a_link_at_reached_is_refused_on_resume_and_its_target_untouched(killed_run, tmp_path):
+    outside = keep_me(tmp_path / "outside" / "victim.txt")
+    (killed_run / "reached").unlink()
+    (killed_run / "reached").symlink_to(outside)
+    with pytest.raises(CheckpointError, match=r"run/reached is a symbolic link \(to .*victim.txt\): checkpoints are not"):
+        resume(killed_run, MeSO, new_env("Pendulum-v1"))
+    assert outside.read_text() == "keep me" and (killed_run / "reached").is_symlink()
+
+
+def test_a_link_at_replay_buffer_is_refused_on_resume_and_its_target_untouched(killed_run, tmp_path):
+    outside = tmp_path / "outside" / "replay_buffer"
+    shutil.move(killed_run / "replay_buffer", outside)
+    keep_me(outside / "unrelated.txt")
+    (killed_run / "replay_buffer").symlink_to(outside, target_is_directory=True)
+    before = sorted(path.name for path in outside.iterdir())
+    with pytest.raises(CheckpointError, match=r"run/replay_buffer is a symbolic link"):
+        resume(killed_run, MeSO, new_env("Pendulum-v1"))
+    assert sorted(path.name for path in outside.iterdir()) == before and (outside / "unrelated.txt").exists()
+
+
+class PlantLink(BaseCallback):
+    """At one step, put a link to ``outside`` at an entry of the checkpoint folder (an entry there moves to it)."""
+
+    def __init__(self, save_path: Path, name: str, outside: Path, at_step: int):
+        super().__init__()
+        self.save_path, self.name, self.outside, self.at_step = save_path, name, outside, at_step
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at_step:
+            if (self.save_path / self.name).exists():
+                shutil.move(self.save_path / self.name, self.outside)
+            (self.save_path / self.name).symlink_to(self.outside, target_is_directory=self.outside.is_dir())
+        return True
+
+
+def test_a_checkpoint_that_becomes_a_link_is_refused_as_a_link_not_as_a_failed_write(tmp_path):
+    save_path, outside = tmp_path / "run", tmp_path / "outside_checkpoint"
+    plant = PlantLink(save_path, "checkpoint_0", outside, at_step=50)
+    with pytest.raises(CheckpointError) as refusal:
+        new_model("meso", "Pendulum-v1").learn(TOTAL, callback=[ExactCheckpointCallback(save_path, FREQ), plant])
+    assert "run/checkpoint_0 is a symbolic link" in str(refusal.value)
+    assert "could not write the checkpoint" not in str(refusal.value)
+    assert sorted(path.name for path in outside.iterdir()) == ["manifest.json", "model.zip", "state.pkl"]
+    assert (save_path / "checkpoint_0").is_symlink() and not (save_path / "checkpoint_100").exists()
+
+
+def test_a_link_planted_at_reached_during_a_run_is_not_written_through(tmp_path):
+    save_path = tmp_path / "run"
+    outside = keep_me(tmp_path / "victim.txt")
+    plant = PlantLink(save_path, "reached", outside, at_step=50)
+    with pytest.raises(CheckpointError, match=r"run/reached is a symbolic link"):
+        new_model("meso", "Pendulum-v1").learn(TOTAL, callback=[ExactCheckpointCallback(save_path, FREQ), plant])
+    assert outside.read_text() == "keep me"

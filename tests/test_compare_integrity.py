@@ -267,21 +267,28 @@ def test_a_variant_without_its_key_says_so():
 # --- (10) a full disk ------------------------------------------------------------------------------------------
 
 
+def full_disk_at(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """
+    ENOSPC when the content of a file ``name`` is flushed to disk (the fsync of its temporary file), as a full disk
+    gives it: the temporary file is created and partly written first. Other files are written as usual.
+    """
+    real_fsync = os.fsync
+
+    def fsync(descriptor: int) -> None:
+        if os.path.basename(os.readlink(f"/proc/self/fd/{descriptor}")).startswith(f".{name}."):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_fsync(descriptor)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
 def test_a_full_disk_fails_the_run_and_stops_the_grid_cleanly(grid_copy, monkeypatch, capsys):
     """
     ENOSPC when a ``run.json`` is written, in the worker (its commit) and in compare (the failure record): that run
     fails with the message, the other run in flight is stopped, nothing finished is touched, no temporary file is
     left. Workers are forked here, so that they inherit the full disk.
     """
-    real_write_text = Path.write_text
-
-    def full_disk(self: Path, *args, **kwargs):
-        if not self.name.endswith(".tmp"):
-            return real_write_text(self, *args, **kwargs)
-        self.touch()  # the file is created, then the disk is full
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
-
-    monkeypatch.setattr(Path, "write_text", full_disk)
+    full_disk_at(RUN_FILE, monkeypatch)
     monkeypatch.setattr(backends, "get_context", lambda method: multiprocessing.get_context("fork"))
     # seed 5 fails at once (no training): its failure record meets the full disk while seed 6 is in flight
     monkeypatch.setenv(FAIL_ENV_VAR, f"meso/{ENV}/5")
@@ -290,7 +297,8 @@ def test_a_full_disk_fails_the_run_and_stops_the_grid_cleanly(grid_copy, monkeyp
     assert run_compare(argv) == 1
     out = capsys.readouterr().out
     assert "No space left on device" in out and "stopped: the results folder cannot be written" in out
-    assert f"FAILED meso/{ENV}/5" in out
+    # The log is where the run left it: its run.json could not be written, so its folder is still the .partial one
+    assert f"FAILED meso/{ENV}/5" in out and f"(log: {grid_copy / ENV / 'meso' / 'seed_5.partial' / 'log.txt'})" in out
     assert mtimes(grid_copy) == before
     assert not list(grid_copy.rglob("*.tmp"))
     assert not (grid_copy / ENV / "meso" / "seed_5").exists() and not (grid_copy / ENV / "meso" / "seed_6").exists()
@@ -299,12 +307,7 @@ def test_a_full_disk_fails_the_run_and_stops_the_grid_cleanly(grid_copy, monkeyp
 def test_a_full_disk_leaves_a_committed_run_and_no_temporary_file(grid_copy, monkeypatch):
     store = ResultsStore(grid_copy)
     before = (grid_copy / RUN_DIRS[0] / RUN_FILE).read_bytes()
-
-    def full_disk(self: Path, *args, **kwargs):
-        self.touch()
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
-
-    monkeypatch.setattr(Path, "write_text", full_disk)
+    full_disk_at(RUN_FILE, monkeypatch)
     with pytest.raises(OSError, match="No space left"):
         store.record_failure(ENV, "meso", 0, {"error": "x"})
     assert (grid_copy / RUN_DIRS[0] / RUN_FILE).read_bytes() == before

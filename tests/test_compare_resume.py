@@ -210,3 +210,76 @@ def test_every_algorithm_killed_three_times_through_compare_equals_uninterrupted
         assert all(entry["exact"] for entry in info["resumed"])
         pd.testing.assert_frame_equal(evaluations(killed), evaluations(run.path), obj=str(killed))
         assert (killed / ACTION_DIFFS_FILE).read_bytes() == (run.path / ACTION_DIFFS_FILE).read_bytes(), killed
+
+
+# --- issue 38: links in a run's checkpoints, an edited manifest ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def killed_results(tmp_path_factory):
+    """The results folder of a grid whose run was killed at step 250: its failure record keeps checkpoint_200."""
+    results = tmp_path_factory.mktemp("killed") / "results"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv(KILL_ENV_VAR, "meso/Pendulum-v1/0@250")
+        with pytest.raises(SystemExit):
+            compare.main(grid_args(results))
+    assert checkpoint_dirs(results / RUN / CHECKPOINTS_DIR)
+    return results
+
+
+def files_below(folder) -> dict:
+    return {path.relative_to(folder): path.read_bytes() for path in sorted(folder.rglob("*")) if path.is_file()}
+
+
+@pytest.mark.parametrize("link", ["reached", "replay_buffer", "parked checkpoints"])
+def test_a_link_in_a_run_s_checkpoints_is_refused_and_its_target_untouched(killed_results, tmp_path, capsys, link):
+    """
+    The three links of the issue, each to a target outside the results folder: compare refuses the grid before
+    any run, naming the link, and neither the target nor the link is written, deleted or moved.
+    """
+    results, outside = tmp_path / "results", tmp_path / "outside"
+    shutil.copytree(killed_results, results)
+    outside.mkdir()
+    checkpoints = results / RUN / CHECKPOINTS_DIR
+    if link == "reached":
+        (outside / "victim.txt").write_text("keep me")
+        (checkpoints / "reached").unlink()
+        path, target = checkpoints / "reached", outside / "victim.txt"
+    elif link == "replay_buffer":
+        shutil.move(checkpoints / "replay_buffer", outside / "replay_buffer")
+        (outside / "replay_buffer" / "unrelated.txt").write_text("keep me")
+        path, target = checkpoints / "replay_buffer", outside / "replay_buffer"
+    else:
+        # Where compare parks a stopped attempt's checkpoints while it empties the staging folder
+        shutil.move(checkpoints, outside / "checkpoints")
+        path, target = results / "Pendulum-v1" / "meso" / ".seed_0.partial.checkpoints", outside / "checkpoints"
+    path.symlink_to(target, target_is_directory=target.is_dir())
+    before = files_below(outside)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        compare.main(grid_args(results))
+    assert exit_info.value.code == 2
+    out = capsys.readouterr().out
+    assert "nothing was run" in out and f"{path} is a symbolic link (to {target})" in out
+    assert files_below(outside) == before and path.is_symlink()
+    assert json.loads((results / RUN / RUN_FILE).read_text())["status"] == "error"
+
+
+def test_an_edited_manifest_is_refused_and_the_run_starts_over(killed_results, tmp_path):
+    """
+    The manifest's buffer position edited (500 to 400 in the issue; here 200 to 100): refused and named, and the run
+    starts over, as for any damaged checkpoint (whose results equal the uninterrupted run's: the test above).
+    """
+    results = tmp_path / "results"
+    shutil.copytree(killed_results, results)
+    (checkpoint,) = checkpoint_dirs(results / RUN / CHECKPOINTS_DIR)
+    manifest_path = checkpoint / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    assert manifest["replay_buffer"]["pos"] == 200
+    manifest["replay_buffer"]["pos"] = 100
+    manifest_path.write_text(json.dumps(manifest, indent=1))
+    compare.main(grid_args(results))
+    info = json.loads((results / RUN / RUN_FILE).read_text())
+    assert info["status"] == "ok" and "resumed" not in info
+    assert "checkpoint_200 is damaged: its manifest.json is not the one recorded" in info["checkpoint_refused"]
+    assert "not resuming" in (results / RUN / LOG_FILE).read_text()

@@ -172,6 +172,7 @@ NOT_TRAINING_CODE = {
     "cli.py",
     "enjoy.py",
     "evaluation_files.py",
+    "files.py",
     "version.py",
     "experiments/__init__.py",
     "experiments/aggregate.py",
@@ -181,7 +182,6 @@ NOT_TRAINING_CODE = {
     "experiments/compare.py",
     "experiments/evaluation.py",
     "experiments/figures.py",
-    "experiments/files.py",
     "experiments/grid.py",
     "experiments/plan.py",
     "experiments/reference_scores.py",
@@ -225,3 +225,20 @@ def test_the_digest_of_an_installed_package_is_the_source_s(tmp_path):
     code = "from sb3_meso.version import code_digest, is_training_code, training_code_digest; print(training_code_digest())"
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert run.stdout.strip() == training_code_digest()
+
+
+def test_one_atomic_writer_of_the_standard_library_serves_the_report_the_store_and_the_checkpoints():
+    """``sb3_meso.files`` writes every file the report, the store, the runner and the checkpoints write atomically."""
+    writers = {module for module, imported in IMPORTS.items() if "sb3_meso.files" in imported}
+    assert {
+        "sb3_meso.checkpoint",
+        "sb3_meso.experiments.store",
+        "sb3_meso.experiments.report",
+        "sb3_meso.experiments.figures",
+        "sb3_meso.experiments.runner",
+    } <= writers
+    # Importable from checkpoint.py without the experiments' libraries (nor any other but the standard library's)
+    tree = ast.parse(MODULES["sb3_meso.files"].read_text())
+    imported = {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+    imported |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+    assert {name.split(".")[0] for name in imported} <= set(sys.stdlib_module_names) | {"__future__"}

@@ -431,6 +431,9 @@ def run_grid(
         if backend == "dask":
             if checkpoint_dir is None and scheduler_address is None:
                 checkpoint_dir = store.root / DASK_CHECKPOINTS_DIR
+                for spec in todo:
+                    # In the results folder, as the runs' own: no link on the way to a run's checkpoints, nor in them
+                    store.check_checkpoint_folder(checkpoint_dir / spec.relative_dir())
             todo = [_with_checkpoint_dir(spec, checkpoint_dir) for spec in todo]
         with _sigterm_interrupts(), _Reporter(todo, len(summary.skipped), len(summary.at_stage), console) as reporter:
             if todo and backend == "local":

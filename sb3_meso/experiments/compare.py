@@ -59,7 +59,7 @@ from sb3_meso.experiments.grid import (
     unrunnable_here,
     validate_grid,
 )
-from sb3_meso.experiments.store import LOG_FILE, ResultsFolderBusy, ResultsFolderUnusable, ResultsStore
+from sb3_meso.experiments.store import ResultsFolderBusy, ResultsFolderUnusable, ResultsStore
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -266,9 +266,10 @@ def main(argv: list[str] | None = None) -> None:
     )
     store = ResultsStore(args.results_dir)
     for spec, error in summary.failed:
-        log = store.run_dir(*spec.key) / LOG_FILE
+        log = store.log_file(*spec.key)
+        where = f"log: {log}" if log is not None else "no log"
         # escape: an error's text ("[Errno 28] ...", a path "[/...") is not markup
-        console.print(f"[red]FAILED[/red] {escape(f'{spec.name}: {error} (log: {log})')}", highlight=False)
+        console.print(f"[red]FAILED[/red] {escape(f'{spec.name}: {error} ({where})')}", highlight=False)
     if summary.stopped:
         console.print(
             f"sb3-meso compare: stopped: {summary.stopped}; finished runs are kept, the runs in flight are left as "

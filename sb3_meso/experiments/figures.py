@@ -1,7 +1,7 @@
 """
 The report's figures: learning curves (Fig. 4), action-difference heatmaps (Fig. 5), policy std (Fig. 6), Q (Fig. 7)
 and the two aggregate figures. They are drawn on :class:`matplotlib.figure.Figure` objects, with no pyplot state
-and no backend to set, and written as PNG files through :func:`~sb3_meso.experiments.files.write_file`.
+and no backend to set, and written as PNG files through :func:`~sb3_meso.files.write_file`.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 
 from sb3_meso.experiments import aggregate
-from sb3_meso.experiments.files import write_file
 from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, t_interval
 from sb3_meso.experiments.tables import algo_order
+from sb3_meso.files import write_file
 
 FIGURES_DIR = "figures"
 
@@ -139,7 +139,7 @@ def algo_colors(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def save_figure(fig: Any, path: Path) -> None:
-    """Write ``fig`` as a PNG file (through :func:`~sb3_meso.experiments.files.write_file`)."""
+    """Write ``fig`` as a PNG file (through :func:`~sb3_meso.files.write_file`)."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     write_file(path, buffer.getvalue())

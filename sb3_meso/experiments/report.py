@@ -67,11 +67,11 @@ from sb3_meso.experiments.figures import (
     plot_sample_efficiency,
     policy_families,
 )
-from sb3_meso.experiments.files import write_file
 from sb3_meso.experiments.plan import PLAN_FILE, AnalysisPlan, PlanError, read_plan
 from sb3_meso.experiments.runs import FINAL_WINDOW, did_not_train, final_return, load_runs, machines_text, stage_text
 from sb3_meso.experiments.statistics import IQM_MIN_SEEDS, MIN_SEEDS_FOR_CI
 from sb3_meso.experiments.tables import algo_order, markdown_table, summarize
+from sb3_meso.files import write_file
 
 REPORT_FILE = "report.md"
 

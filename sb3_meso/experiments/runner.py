@@ -29,6 +29,7 @@ from typing import Any
 
 from sb3_meso.experiments.spec import SPEC_KEYS, RunSpec, experiment_manager, zoo_hyperparams
 from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, ResultsStore, StoredRun
+from sb3_meso.files import write_file
 
 # A dask worker runs in a temporary folder named <prefix><pid>@<host>@...: a folder left by a killed worker is
 # recognised, and removed, from its name
@@ -104,6 +105,7 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         TrainingPaused,
         checkpoint_dirs,
         load_checkpoint,
+        refuse_links,
     )
 
     started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
@@ -128,6 +130,9 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     pause_at = spec.until or None
     # What the checkpoints record of their run, and what a resume must match (read only where there are checkpoints)
     settings = StoredRun(out_dir, expected_info(spec)).settings if spec.checkpoint_freq > 0 else {}
+    if spec.checkpoint_freq > 0:
+        # Before the refusals below, which remove the checkpoints: a link is named and left as it is
+        refuse_links(checkpoint_path)
     if spec.checkpoint_freq > 0 and checkpoint_dirs(checkpoint_path):
         try:
             _check_checkpoint_settings(checkpoint_path, settings)
@@ -151,7 +156,7 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
         else:
             if spec.checkpoint_freq > 0:
                 checkpoint_path.mkdir(parents=True, exist_ok=True)
-                (checkpoint_path / CHECKPOINT_SETTINGS_FILE).write_text(json.dumps(settings, indent=1, sort_keys=True))
+                write_file(checkpoint_path / CHECKPOINT_SETTINGS_FILE, json.dumps(settings, indent=1, sort_keys=True).encode())
                 exp_manager.callbacks.append(
                     ExactCheckpointCallback(checkpoint_path, spec.checkpoint_freq, [metrics], pause_at=pause_at)
                 )
@@ -169,7 +174,7 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     stages.append(_stage_record(started_at, start, from_step, int(model.num_timesteps)))
     if "paused_at" in info:
         # Beside the checkpoints, so that the next stage's run.json lists every stage
-        (checkpoint_path / STAGES_FILE).write_text(json.dumps(stages, indent=1))
+        write_file(checkpoint_path / STAGES_FILE, json.dumps(stages, indent=1).encode())
     else:
         # The checkpoints served their purpose; a finished run's folder holds its results only
         shutil.rmtree(checkpoint_path, ignore_errors=True)

@@ -40,6 +40,7 @@ from typing import Any
 from filelock import FileLock, Timeout
 
 from sb3_meso.evaluation_files import ACTION_DIFFS_FILE, EVALUATIONS_FILE
+from sb3_meso.files import links_below, write_file
 
 RUN_FILE = "run.json"
 PARTIAL_SUFFIX = ".partial"
@@ -93,6 +94,14 @@ PER_RUN_KEYS = frozenset(
 # one configuration with a run written now
 SETTING_DEFAULTS = {"variant": ""}
 NOT_FOLLOWED = "a symbolic link (not followed: runs are read only from real folders and files in the results folder)"
+
+
+def _link_refusal(path: Path) -> str:
+    """Why ``path``, a symbolic link below the results folder, stops a write there."""
+    return (
+        f"{path} is a symbolic link (to {os.readlink(path)}): sb3-meso compare does not read, write or delete through "
+        "links in a results folder; replace it by a real file or folder, or use another --results-dir"
+    )
 
 
 class ResultsFolderBusy(RuntimeError):
@@ -181,18 +190,6 @@ def _file_record(path: Path) -> dict[str, Any]:
     data = path.read_bytes()
     # Data rows: lines after the header
     return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(), "rows": max(data.count(b"\n") - 1, 0)}
-
-
-def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
-        os.replace(tmp, path)
-    except BaseException:
-        # A full disk must not leave a cut (often empty) temporary file behind
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
 
 
 def _csv_rows(path: Path) -> list[list[str]]:
@@ -359,27 +356,69 @@ class ResultsStore:
         final = self.run_dir(env_id, algo, seed)
         return final.with_name(final.name + PARTIAL_SUFFIX)
 
+    def parked_checkpoints_dir(self, env_id: str, algo: str, seed: int) -> Path:
+        """
+        :return: where :meth:`begin` parks a stopped attempt's checkpoints while it empties the staging folder (a
+            hidden name beside it: no run of the layout)
+        """
+        staging = self.staging_dir(env_id, algo, seed)
+        return staging.with_name(f".{staging.name}.{CHECKPOINTS_DIR}")
+
+    def log_file(self, env_id: str, algo: str, seed: int) -> Path | None:
+        """
+        :return: the run's latest ``log.txt`` where it is: in its staging folder when the run could not be committed
+            (its ``run.json`` could not be written, say; the committed folder may hold an earlier attempt's), else in
+            its committed folder; ``None`` if it has none
+        """
+        return next(
+            (
+                folder / LOG_FILE
+                for folder in (self.staging_dir(env_id, algo, seed), self.run_dir(env_id, algo, seed))
+                if (folder / LOG_FILE).is_file()
+            ),
+            None,
+        )
+
     def check_writable(self, env_id: str, algo: str, seed: int) -> None:
         """
         Refuse to write a run where a write or delete could leave the results folder, or could not happen: a
-        symbolic link below the root on the way to the run's folders (a replace would delete through it), or an
-        existing folder on that way that is not a writable folder.
+        symbolic link below the root on the way to the run's folders or to its checkpoint folders (in the run's
+        folder, its staging folder, and parked beside it), or anywhere inside those checkpoint folders (a resume
+        would read through it, a replace or delete would follow it), or an existing folder on that way that is not
+        a writable folder. A link is named, never deleted.
 
         :raises ResultsFolderUnusable: with the path and why
         """
-        for target in (self.run_dir(env_id, algo, seed), self.staging_dir(env_id, algo, seed)):
-            path = self.root
-            for part in target.relative_to(self.root).parts:
-                path = path / part
-                if path.is_symlink():
-                    raise ResultsFolderUnusable(
-                        f"{path} is a symbolic link (to {os.readlink(path)}): sb3-meso compare does not write or "
-                        "delete through links in a results folder; replace it by a real folder, or use another "
-                        "--results-dir"
-                    )
-                if path.exists() and not (path.is_dir() and os.access(path, os.W_OK | os.X_OK)):
-                    why = "is not a folder" if not path.is_dir() else "is not writable"
-                    raise ResultsFolderUnusable(f"{path} {why}: the run {algo}/{env_id}/{seed} cannot be written")
+        run, staging = self.run_dir(env_id, algo, seed), self.staging_dir(env_id, algo, seed)
+        for target in (run, staging):
+            self._check_way(target, f"the run {algo}/{env_id}/{seed} cannot be written")
+        for checkpoints in (self.parked_checkpoints_dir(env_id, algo, seed), staging / CHECKPOINTS_DIR, run / CHECKPOINTS_DIR):
+            self.check_checkpoint_folder(checkpoints)
+
+    def check_checkpoint_folder(self, folder: Path) -> None:
+        """
+        Refuse a folder of exact checkpoints below the root that a link leads to, or that holds a link anywhere
+        (``reached``, ``replay_buffer``, a checkpoint or a file of one): a resume would read through it, and the
+        next checkpoint would write or delete through it.
+
+        :param folder: the checkpoint folder, below the root (it need not exist)
+        :raises ResultsFolderUnusable: naming the link
+        """
+        self._check_way(folder, f"the checkpoints in {folder} cannot be written")
+        links = links_below(folder) if folder.is_dir() else []
+        if links:
+            raise ResultsFolderUnusable(_link_refusal(links[0]))
+
+    def _check_way(self, target: Path, cannot: str) -> None:
+        """Refuse a link, or an existing entry that is not a writable folder, from below the root down to ``target``."""
+        path = self.root
+        for part in target.relative_to(self.root).parts:
+            path = path / part
+            if path.is_symlink():
+                raise ResultsFolderUnusable(_link_refusal(path))
+            if path.exists() and not (path.is_dir() and os.access(path, os.W_OK | os.X_OK)):
+                why = "is not a folder" if not path.is_dir() else "is not writable"
+                raise ResultsFolderUnusable(f"{path} {why}: {cannot}")
 
     # --- the lock ---------------------------------------------------------------------------------------
 
@@ -429,9 +468,9 @@ class ResultsStore:
         self.check_writable(env_id, algo, seed)
         staging = self.staging_dir(env_id, algo, seed)
         failed = self.run_dir(env_id, algo, seed)
-        # Parked beside the staging folder while it is emptied (a hidden name: no run of the layout); a kill
-        # between the moves leaves them there, and the next attempt takes them from there
-        parked = staging.with_name(f".{staging.name}.{CHECKPOINTS_DIR}")
+        # Parked beside the staging folder while it is emptied; a kill between the moves leaves them there, and the
+        # next attempt takes them from there
+        parked = self.parked_checkpoints_dir(env_id, algo, seed)
         sources = [parked, staging / CHECKPOINTS_DIR, failed / CHECKPOINTS_DIR]
         kept = next((source for source in sources if checkpoint_dirs(source)), None)
         if kept != parked:
@@ -463,7 +502,7 @@ class ResultsStore:
         self.check_writable(env_id, algo, seed)
         staging = self.staging_dir(env_id, algo, seed)
         info = {**info, "integrity": self.integrity_record(staging)}
-        _write_json_atomic(staging / RUN_FILE, info)
+        write_file(staging / RUN_FILE, json.dumps(info, indent=2, sort_keys=True, default=str).encode())
         final = self.run_dir(env_id, algo, seed)
         if final.exists():
             shutil.rmtree(final)

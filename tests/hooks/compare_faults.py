@@ -34,7 +34,7 @@ def _kill_in_checkpoint(nth: int) -> None:
     """SIGKILL this process once the ``nth`` checkpoint it writes is half written (its state file, not its manifest)."""
     from sb3_meso import checkpoint
 
-    write, written = checkpoint._write_durably, [0]
+    write, written = checkpoint.write_file, [0]
 
     def write_then_maybe_die(path, data: bytes) -> None:
         write(path, data)
@@ -43,7 +43,7 @@ def _kill_in_checkpoint(nth: int) -> None:
             if written[0] == nth:
                 os.kill(os.getpid(), signal.SIGKILL)
 
-    checkpoint._write_durably = write_then_maybe_die
+    checkpoint.write_file = write_then_maybe_die
 
 
 def install() -> None:
