@@ -21,7 +21,10 @@ A checkpoint is taken at the start of a rollout, after the previous rollout's gr
 which ``learn``'s loop can be entered again without skipping or repeating anything. Each is written to a staging
 folder, every file fsynced, then renamed into place; only then is the previous checkpoint removed. Its
 ``manifest.json`` records every file's size and SHA-256, the package versions and what the run is (algorithm,
-envs), and :func:`resume` refuses a checkpoint that does not match.
+envs), and the manifest's own SHA-256 is recorded beside the checkpoints (``manifests.json``). :func:`resume`
+verifies the checkpoint whole before it reads anything of it (the manifest against its recorded hash, the files the
+format requires, the replay buffer's chain against its position, every file against its record), refuses one that
+does not match, and refuses a folder with a symbolic link anywhere below it (:func:`refuse_links`).
 
 **Stages of one run.** ``ExactCheckpointCallback(..., pause_at=N)`` pauses the run at the first rollout start at or
 after step ``N``: it writes a checkpoint there and raises :class:`TrainingPaused` out of ``learn``. The run keeps the
