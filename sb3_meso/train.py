@@ -68,6 +68,7 @@ def check_arguments(argv: list[str]) -> str | None:
     import gymnasium as gym
     from rl_zoo3.utils import ALGOS
 
+    from sb3_meso.experiments.arguments import as_options
     from sb3_meso.experiments.grid import hyperparameter_problems
 
     try:
@@ -77,7 +78,7 @@ def check_arguments(argv: list[str]) -> str | None:
     if args.algo not in ALGOS:
         return f"--algo: unknown algorithm {args.algo!r}{_did_you_mean(args.algo, list(ALGOS))}; known: {', '.join(ALGOS)}"
     if problems := hyperparameter_problems(args.algo, args.algo, ALGOS[args.algo], args.hyperparams):
-        return "; ".join(problems)
+        return as_options("; ".join(problems), {"hyperparams": "--hyperparams"})
     for module in args.gym_packages:
         try:
             importlib.import_module(module)

@@ -14,6 +14,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
 from sb3_meso.experiments import compare
+from sb3_meso.experiments.backends import GridSummary
 from sb3_meso.experiments.store import RUN_FILE
 
 # The faults the compare tests inject (tests/hooks/compare_faults.py): in this process, and, through PYTHONPATH's
@@ -187,3 +188,25 @@ def write_run_folder(root: Path, info: dict, rows: list[dict], action_diffs: dic
     if action_diffs is not None:
         pd.DataFrame(action_diffs).to_csv(run / ACTION_DIFFS_FILE, index=False)
     return run
+
+
+def compare_exit_code(argv: list[str]) -> int:
+    """:return: the exit status of ``sb3-meso compare`` run on ``argv`` in this process."""
+    try:
+        compare.main(argv)
+    except SystemExit as exit_info:
+        return exit_info.code if isinstance(exit_info.code, int) else 1
+    return 0
+
+
+@pytest.fixture
+def no_runs(monkeypatch):
+    """``compare``'s backend replaced: the runs it would start, none started."""
+    started = []
+
+    def run_grid(specs, *args, **kwargs):
+        started.extend(specs)
+        return GridSummary(completed=list(specs))
+
+    monkeypatch.setattr(compare, "run_grid", run_grid)
+    return started

@@ -121,21 +121,40 @@ def test_compare_suggests_algorithms_and_keys():
     from sb3_meso.experiments.grid import validate_grid
 
     errors = validate_grid(["mseo", "sac"], ["Pendulum-v1"], {"mseo": {}, "sac": {"lerning_rate": 1e-3}})
-    assert any(error.startswith("--algos: unknown algorithm 'mseo' (did you mean 'meso'?)") for error in errors)
-    assert "--hyperparams: sac does not take 'lerning_rate' (did you mean 'learning_rate'?)" in errors
+    assert any(error.startswith("`algos`: unknown algorithm 'mseo' (did you mean 'meso'?)") for error in errors)
+    assert "`hyperparams`: sac does not take 'lerning_rate' (did you mean 'learning_rate'?)" in errors
     # a valid override for an algorithm mistyped in --algos: the typo is named, the override is not called malformed
     errors = []
     parse_hyperparams(["meso:beta=-1"], ["mseo", "sac"], errors)
     assert errors == [
-        "--hyperparams: 'meso:beta=-1' is for meso, which is not in --algos ['mseo', 'sac'] "
+        "`hyperparams`: 'meso:beta=-1' is for meso, which is not in `algos` ['mseo', 'sac'] "
         "('mseo' there looks like a typo of 'meso')"
     ]
     errors = []
     parse_hyperparams(["meso:beta=-1"], ["sac"], errors)
-    assert errors == ["--hyperparams: 'meso:beta=-1' is for meso, which is not in --algos ['sac']: add meso to --algos"]
+    assert errors == ["`hyperparams`: 'meso:beta=-1' is for meso, which is not in `algos` ['sac']: add meso to `algos`"]
     with pytest.raises(
-        GridError, match=r"'mseo:beta=1' is for 'mseo', not one of --algos \['meso'\] \(did you mean 'meso'\?\)"
+        GridError, match=r"'mseo:beta=1' is for 'mseo', not one of `algos` \['meso'\] \(did you mean 'meso'\?\)"
     ):
         parse_hyperparams(["mseo:beta=1"], ["meso"])
-    with pytest.raises(GridError, match=r"--algo-seeds: 'sca=1' is for 'sca'.*\(did you mean 'sac'\?\)"):
+    with pytest.raises(GridError, match=r"`algo_seeds`: 'sca=1' is for 'sca'.*\(did you mean 'sac'\?\)"):
         parse_algo_seeds(["sca=1"], ["meso", "sac"], [0])
+
+
+def test_library_errors_name_fields_and_compare_shows_its_options():
+    from sb3_meso.experiments import compare
+    from sb3_meso.experiments.arguments import GridError, as_options, parse_per_env
+
+    with pytest.raises(GridError) as error:
+        parse_per_env(["Walker2d-v5=10"], ["Pendulum-v1"], 0, "n_timesteps")
+    assert str(error.value) == "`n_timesteps`: 'Walker2d-v5' is not one of `envs` ['Pendulum-v1']"
+    options = compare._options()
+    assert compare._shown(str(error.value)) == "--n-timesteps: 'Walker2d-v5' is not one of --envs ['Pendulum-v1']"
+    # every setting the library's messages name is an option of compare's
+    fields = ["algos", "envs", "seeds", "algo_seeds", "n_timesteps", "eval_freq", "n_eval_episodes", "hyperparams"]
+    fields += ["variants", "allow_untrained", "results_dir", "n_workers", "n_threads", "backend"]
+    assert {field: options[field] for field in fields} == {field: "--" + field.replace("_", "-") for field in fields} | {
+        "variants": "--variant"
+    }
+    # a name that is not a setting (MeSO's `beta` in its own messages) is left as it is
+    assert as_options("`hyperparams`: meso: `beta` must be >= 0", options) == "--hyperparams: meso: `beta` must be >= 0"

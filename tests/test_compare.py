@@ -128,7 +128,7 @@ def test_other_settings_are_refused(tmp_path_factory, capsys):
 
 def test_cli_parsing():
     envs = ["Pendulum-v1", "Hopper-v5"]
-    assert parse_per_env(["5000", "Hopper-v5=1e4"], envs, 0, "--n-timesteps") == {
+    assert parse_per_env(["5000", "Hopper-v5=1e4"], envs, 0, "n_timesteps") == {
         "Pendulum-v1": 5000,
         "Hopper-v5": 10000,
     }
@@ -136,9 +136,9 @@ def test_cli_parsing():
     assert parse_hyperparams(["td3:learning_starts=1000", "td3:policy_kwargs=dict(net_arch=[64])"], ["td3"]) == {
         "td3": {"learning_starts": 1000, "policy_kwargs": "dict(net_arch=[64])"}
     }
-    with pytest.raises(GridError, match=r"--n-timesteps: 'Walker2d-v5' is not one of --envs"):
-        parse_per_env(["Walker2d-v5=10"], envs, 0, "--n-timesteps")
-    with pytest.raises(GridError, match=r"--hyperparams: 'learning_starts=1000' is not ALGO:KEY=VALUE"):
+    with pytest.raises(GridError, match=r"`n_timesteps`: 'Walker2d-v5' is not one of `envs`"):
+        parse_per_env(["Walker2d-v5=10"], envs, 0, "n_timesteps")
+    with pytest.raises(GridError, match=r"`hyperparams`: 'learning_starts=1000' is not ALGO:KEY=VALUE"):
         parse_hyperparams(["learning_starts=1000"], ["td3"])
     grid = build_grid(
         ["ppo", "meso"], envs, {"ppo": [0], "meso": [0, 1]}, {"Pendulum-v1": 100, "Hopper-v5": 200}, dict.fromkeys(envs, 50)
@@ -204,7 +204,7 @@ def test_bf16_grid_on_a_cpu_without_bf16_is_refused_before_any_run(monkeypatch, 
         assert errors == []
         return
     assert errors == [
-        "--hyperparams: meso-bf16: bf16_matmul=True, but this machine's CPU has no bf16 matrix instructions (AMX or "
+        "`hyperparams`: meso-bf16: bf16_matmul=True, but this machine's CPU has no bf16 matrix instructions (AMX or "
         "AVX-512-BF16), so its runs would fail; run the grid on a CPU that has them (or on dask workers that do)"
     ]
     argv = ["--algos", "meso", "--variant", "meso-bf16=meso:bf16_matmul=True", "--envs", ENV, "--seeds", "0"]
@@ -221,4 +221,4 @@ def test_bad_variants_are_listed():
     variants = parse_variants(["bad=meso:forward_kl_gradient=bogus", "other=nosuch:x=1"], ["meso"])
     errors = validate_grid(["meso"], [ENV], {"meso": {}}, variants)
     assert any("bad: `forward_kl_gradient` must be one of" in e for e in errors)
-    assert any("--variant: unknown algorithm 'nosuch'" in e for e in errors)
+    assert any("`variants`: unknown algorithm 'nosuch'" in e for e in errors)

@@ -258,8 +258,8 @@ def test_a_variant_without_its_key_says_so():
     errors: list[str] = []
     parse_variants(["x=meso:", "y=meso:=1"], ["meso"], errors)
     assert errors == [
-        "--variant: 'x=meso:' is not NAME=ALGO:KEY=VALUE (no KEY=VALUE)",
-        "--variant: 'y=meso:=1' is not NAME=ALGO:KEY=VALUE (no KEY)",
+        "`variants`: 'x=meso:' is not NAME=ALGO:KEY=VALUE (no KEY=VALUE)",
+        "`variants`: 'y=meso:=1' is not NAME=ALGO:KEY=VALUE (no KEY)",
     ]
     assert validate_grid(["meso"], [ENV], {"meso": {}}, parse_variants(["meso-b=meso:beta=0.5"], ["meso"])) == []
 
@@ -350,10 +350,10 @@ def test_bad_numbers_are_usage_errors_before_the_lock(tmp_path, capsys, extra, m
 
 
 def test_per_env_numbers_are_whole_and_positive():
-    assert parse_per_env(["1e4", "B=20"], ["A", "B"], 0, "--n-timesteps") == {"A": 10_000, "B": 20}
+    assert parse_per_env(["1e4", "B=20"], ["A", "B"], 0, "n_timesteps") == {"A": 10_000, "B": 20}
     for bad in ("-5", "0", "nan", "-inf", "2.5", "B=0"):
         with pytest.raises(GridError):
-            parse_per_env([bad], ["A", "B"], 0, "--n-timesteps")
+            parse_per_env([bad], ["A", "B"], 0, "n_timesteps")
 
 
 @pytest.mark.parametrize("kind", ["file", "below a file", "read-only"])

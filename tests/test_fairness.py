@@ -5,12 +5,15 @@ any run starts; every algorithm of an env is evaluated on one schedule, whose co
 
 import json
 import re
+import shlex
+from pathlib import Path
 
 import pytest
+from conftest import compare_exit_code as exit_code
 
 from sb3_meso.experiments import compare
 from sb3_meso.experiments.arguments import parse_hyperparams
-from sb3_meso.experiments.backends import GridSummary, _differences
+from sb3_meso.experiments.backends import _differences
 from sb3_meso.experiments.evaluation import MAX_EVAL_SHARE, EvaluationPlan, evaluation_warnings, plan_evaluations
 from sb3_meso.experiments.grid import build_grid, plan_grid
 from sb3_meso.experiments.store import RUN_FILE
@@ -33,27 +36,6 @@ def grid(budget: int, overrides: list[str] | None = None, algos: list[str] = ALG
         {ENV: 1},
         hyperparams=parse_hyperparams(overrides, algos),
     )
-
-
-def exit_code(argv: list[str]) -> int:
-    try:
-        compare.main(argv)
-    except SystemExit as exit_info:
-        return exit_info.code if isinstance(exit_info.code, int) else 1
-    return 0
-
-
-@pytest.fixture
-def no_runs(monkeypatch):
-    """``compare``'s backend replaced: the runs it would start, none started."""
-    started = []
-
-    def run_grid(specs, *args, **kwargs):
-        started.extend(specs)
-        return GridSummary(completed=list(specs))
-
-    monkeypatch.setattr(compare, "run_grid", run_grid)
-    return started
 
 
 @pytest.mark.timeout(300)
@@ -96,7 +78,7 @@ def test_a_budget_that_is_not_a_multiple_of_the_rollout_is_refused_with_the_near
     (refusal,) = refusals
     assert refusal.startswith("ppo on Pendulum-v1 would train past its budget: its rollouts are n_steps 1024 x n_envs 4")
     assert "would become 8192 steps" in refusal and "the nearest are 4096 and 8192" in refusal
-    assert "--n-timesteps 4096 or --n-timesteps 8192" in refusal and "ppo:n_steps=750" in refusal
+    assert "`n_timesteps` 4096 or `n_timesteps` 8192" in refusal and "ppo:n_steps=750" in refusal
     assert warnings == []
     # --allow-untrained is for runs that cannot train, not for runs that train past their budget
     assert check_training(specs, cell_hyperparams(specs), allow_untrained=True)[0] == refusals
@@ -111,6 +93,32 @@ def test_the_zoos_own_budget_is_a_warning_not_a_refusal():
     assert refusals == [] and "trains 102400 steps, past the zoo's 100000-step budget" in warning
 
 
+def test_without_a_budget_every_algorithm_of_an_env_trains_the_largest_zoo_budget():
+    plan = plan_grid(grid(0, algos=["meso", "ppo"]), [ENV])
+    # the zoo's 20000 steps for meso, 100000 for PPO, which PPO's 4096-step rollouts take to 102400
+    assert {spec.n_timesteps for spec in plan.specs} == {102400} and len(plan.specs) == 4
+    assert plan.refusals == [] and not any("past the zoo's" in warning for warning in plan.warnings)
+    line = plan.budgets[ENV].describe()
+    assert line.startswith("budget on Pendulum-v1: 102400 steps for every algorithm (the largest zoo budget, 100000")
+    assert "ppo's 4096-step collections" in line and "the zoo's budget differs for meso (20000), ppo (100000)" in line
+    # a given budget is every algorithm's; the zoo's budgets it replaces are named with it
+    plan = plan_grid(grid(8192, ["td3:learning_starts=1000"]), [ENV])
+    assert {spec.n_timesteps for spec in plan.specs} == {8192}
+    assert plan.budgets[ENV].describe() == (
+        "budget on Pendulum-v1: 8192 steps for every algorithm (`n_timesteps` as given); the zoo's budget differs for "
+        "meso (20000), ppo (100000), sac (20000), td3 (20000)"
+    )
+
+
+@pytest.mark.timeout(300)
+def test_compare_names_the_algorithms_whose_zoo_budget_differs(tmp_path, capsys, no_runs):
+    argv = ["--algos", "meso", "ppo", "--envs", ENV, "--seeds", "0", "--no-save-models", "--n-workers", "2"]
+    assert exit_code([*argv, "--results-dir", str(tmp_path / "results")]) == 0
+    out = capsys.readouterr().out
+    assert "the zoo's budget differs for meso (20000), ppo (100000)" in out and "give --n-timesteps to choose" in out
+    assert {spec.n_timesteps for spec in no_runs} == {102400}
+
+
 def test_an_off_policy_collection_past_the_budget_is_refused():
     specs = grid(1000, ["sac:train_freq=64"], algos=["sac"])
     (refusal,) = check_training(specs, cell_hyperparams(specs))[0]
@@ -122,7 +130,7 @@ def test_a_variant_is_told_to_change_its_own_setting():
         [], [ENV], {"td3-late": [0]}, {ENV: 3000}, {ENV: 1}, variants={"td3-late": ("td3", {"learning_starts": 5000})}
     )
     (refusal,) = check_training(specs, cell_hyperparams(specs))[0]
-    assert refusal.startswith("td3-late on Pendulum-v1 cannot train") and "--variant td3-late=td3:learning_starts=" in refusal
+    assert refusal.startswith("td3-late on Pendulum-v1 cannot train") and "`variants` td3-late=td3:learning_starts=" in refusal
 
 
 # --- the evaluation share -----------------------------------------------------------------------------------
@@ -156,7 +164,7 @@ def test_evaluation_costs_at_most_a_quarter_of_training_when_chosen():
 def test_given_evaluation_settings_are_used_as_given_and_their_share_said():
     plan = plan_evaluations(["150"], 5, [ENV], {ENV: 3000}, {ENV: 200})[ENV]
     assert (plan.eval_freq, plan.n_eval_episodes, plan.chosen) == (150, 5, frozenset())
-    assert "700% of the 3000 training steps (--eval-freq and --n-eval-episodes as given)" in plan.describe(ENV)
+    assert "700% of the 3000 training steps (`eval_freq` and `n_eval_episodes` as given)" in plan.describe(ENV)
     (warning,) = evaluation_warnings({ENV: plan})
     assert "costs 700% of the 3000 training steps, above 25%" in warning
     # an interval given, the episodes chosen: fewer episodes to fit the share
@@ -230,3 +238,50 @@ def test_a_finished_grid_asked_for_a_larger_budget_is_refused_in_words(tmp_path,
     assert "{" not in out and "recorded" not in out
     assert (results / ENV / "meso" / "seed_0" / RUN_FILE).read_text() == before
     assert json.loads(before)["n_timesteps"] == 200
+
+
+# --- the documented commands ------------------------------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def documented_compares(document: str, heading: str) -> list[list[str]]:
+    """The ``sb3-meso compare`` commands of the first bash block under ``heading`` in ``document``, as argv lists."""
+    section = (ROOT / document).read_text().split(heading, 1)[1]
+    block = section.split("```bash\n", 1)[1].split("```", 1)[0]
+    commands = [shlex.split(line, comments=True) for line in block.replace("\\\n", " ").splitlines()]
+    return [command[2:] for command in commands if command[:2] == ["sb3-meso", "compare"]]
+
+
+def with_results_dir(argv: list[str], results: Path) -> list[str]:
+    argv = list(argv)
+    argv[argv.index("--results-dir") + 1] = str(results)
+    return argv
+
+
+@pytest.mark.timeout(300)
+def test_the_reproduce_command_of_the_docs_runs_as_written(tmp_path, capsys, no_runs):
+    commands = documented_compares("docs/benchmarks.md", "## Reproducing the committed results")
+    assert len(commands) == 2
+    for argv in commands:
+        assert exit_code(with_results_dir(argv, tmp_path / "results")) == 0, capsys.readouterr().out
+    out = capsys.readouterr().out
+    # the grid's evaluation costs more than training, as it did when it was run, and nothing else is unusual
+    warnings = [line for line in out.splitlines() if line.startswith("warning")]
+    assert len(warnings) == 6 and all(" costs " in line and "above 25%" in line for line in warnings)
+    # 5 seeds of meso and sac, 3 of td3 and ppo, on 3 envs; PPO to the steps its whole rollouts reach
+    assert len(no_runs) == 48
+    budgets = {(spec.algo, spec.env_id): spec.n_timesteps for spec in no_runs}
+    assert budgets["ppo", "Pendulum-v1"] == 8192 and budgets["ppo", "InvertedPendulum-v5"] == 6144
+    assert budgets["sac", "Hopper-v5"] == 8000 and {spec.eval_freq for spec in no_runs} == {500}
+
+
+@pytest.mark.timeout(300)
+def test_the_readmes_comparison_runs_in_under_an_hour(tmp_path, capsys, no_runs):
+    (argv,) = documented_compares("README.md", "## Comparing against SAC, TD3 and PPO")
+    assert exit_code(with_results_dir(argv, tmp_path / "results")) == 0
+    out = capsys.readouterr().out
+    assert "warning" not in out and len(no_runs) == 12 and {spec.n_timesteps for spec in no_runs} == {8192}
+    # the estimate the README quotes
+    assert "estimated compute: 12 runs, 98,304 env steps (and at most 24,000 evaluating), 73,968 gradient steps" in out
+    assert "98,304 env steps" in (ROOT / "README.md").read_text() and "73,968 gradient steps" in out

@@ -1,7 +1,11 @@
 """
 The items of ``sb3-meso compare``'s command line parsed and checked (``ENV=N``, ``ALGO=S1,S2``, ``ALGO:KEY=VALUE``,
-``NAME=ALGO:KEY=VALUE``), before any run starts: a wrong item raises :class:`GridError`, naming the option it came
+``NAME=ALGO:KEY=VALUE``), before any run starts: a wrong item raises :class:`GridError`, naming the setting it came
 from, which the command line turns into its message and exit status.
+
+The library's messages name a grid's settings by their field names in backquotes (`` `n_timesteps` ``, the
+parameter names of :func:`~sb3_meso.experiments.grid.build_grid` and its neighbours); a command line shows its own
+options in their place (:func:`as_options`).
 """
 
 from __future__ import annotations
@@ -10,7 +14,7 @@ import difflib
 import math
 import re
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import yaml
@@ -27,8 +31,24 @@ MAX_NAME_BYTES = 255
 MAX_SEED = 2**32 - 1
 
 
+# A setting named in a library message: its field name in backquotes
+FIELD = re.compile(r"`([a-z][a-z0-9_]*)`")
+
+
 class GridError(ValueError):
     """A grid argument that cannot be used, or a grid that a results folder refuses."""
+
+
+def as_options(message: str, options: Mapping[str, str]) -> str:
+    """
+    A library message as a command line shows it: each setting named by its field (`` `n_timesteps` ``) named by
+    the option that gives it (``--n-timesteps``).
+
+    :param message: the library's message
+    :param options: ``{field: option}``
+    :return: the message (a field without an option is left as it is)
+    """
+    return FIELD.sub(lambda match: options.get(match[1], match[0]), message)
 
 
 def did_you_mean(word: str, choices: Iterable[str]) -> str:
@@ -53,7 +73,7 @@ def zoo_algorithm_classes() -> dict[str, type]:
 
 
 def parse_per_env(
-    values: Sequence[str] | None, envs: Sequence[str], default: int, option: str, minimum: int = 1
+    values: Sequence[str] | None, envs: Sequence[str], default: int, field: str, minimum: int = 1
 ) -> dict[str, int]:
     """
     Parse ``N`` (every env) and ``ENV=N`` (one env) items; ``N`` is a whole number (``1e4`` is accepted).
@@ -61,7 +81,7 @@ def parse_per_env(
     :param values: the option's items
     :param envs: the grid's environments
     :param default: the value for envs not given
-    :param option: the option's name, for error messages
+    :param field: the setting's name, for error messages (``n_timesteps``)
     :param minimum: the smallest value an item may give
     :return: ``{env: value}``
     :raises GridError: an item is not ``N`` or ``ENV=N`` with ``ENV`` one of ``envs`` and ``N >= minimum``
@@ -74,14 +94,14 @@ def parse_per_env(
         except ValueError:
             parsed = math.nan
         if not parsed.is_integer():  # "abc", "nan", "inf", "1.5": not a count of steps
-            raise GridError(f"{option}: {item!r} is not N or ENV=N with N a whole number")
+            raise GridError(f"`{field}`: {item!r} is not N or ENV=N with N a whole number")
         value = int(parsed)
         if value < minimum:
-            raise GridError(f"{option}: {item!r} must be at least {minimum}")
+            raise GridError(f"`{field}`: {item!r} must be at least {minimum}")
         if not sep:
             result = dict.fromkeys(envs, value)
         elif env not in result:
-            raise GridError(f"{option}: {env!r} is not one of --envs {list(envs)}")
+            raise GridError(f"`{field}`: {env!r} is not one of `envs` {list(envs)}")
         else:
             result[env] = value
     return result
@@ -102,26 +122,26 @@ def parse_algo_seeds(values: Sequence[str] | None, algos: Sequence[str], seeds: 
     for item in values or ():
         algo, sep, seed_list = item.partition("=")
         if not sep:
-            raise GridError(f"--algo-seeds: {item!r} is not ALGO=S1,S2,... (no =)")
+            raise GridError(f"`algo_seeds`: {item!r} is not ALGO=S1,S2,... (no =)")
         if algo not in result:
             raise GridError(
-                f"--algo-seeds: {item!r} is for {algo!r}, not one of --algos or --variant {list(algos)}"
+                f"`algo_seeds`: {item!r} is for {algo!r}, not one of `algos` or `variants` {list(algos)}"
                 f"{did_you_mean(algo, algos)}"
             )
         try:
             result[algo] = [int(s) for s in seed_list.split(",") if s]
         except ValueError:
-            raise GridError(f"--algo-seeds: {item!r} has a seed that is not an integer") from None
+            raise GridError(f"`algo_seeds`: {item!r} has a seed that is not an integer") from None
     for algo, algo_seeds in result.items():
         # A seed given twice would put two runs in one folder; a negative one is refused by numpy's seeding
-        option = "--algo-seeds" if values and any(item.startswith(f"{algo}=") for item in values) else "--seeds"
+        field = "algo_seeds" if values and any(item.startswith(f"{algo}=") for item in values) else "seeds"
         if twice := sorted(seed for seed, count in Counter(algo_seeds).items() if count > 1):
-            raise GridError(f"{option}: {algo} is given seed {', '.join(map(str, twice))} more than once")
+            raise GridError(f"`{field}`: {algo} is given seed {', '.join(map(str, twice))} more than once")
         if negative := [seed for seed in algo_seeds if seed < 0]:
-            raise GridError(f"{option}: {algo} is given the negative seed {', '.join(map(str, negative))}")
+            raise GridError(f"`{field}`: {algo} is given the negative seed {', '.join(map(str, negative))}")
         # numpy and gymnasium take seeds below 2**32; a larger one would fail inside the run, after its folder exists
         if too_large := [seed for seed in algo_seeds if seed > MAX_SEED]:
-            raise GridError(f"{option}: {algo} is given the seed {', '.join(map(str, too_large))}, above {MAX_SEED}")
+            raise GridError(f"`{field}`: {algo} is given the seed {', '.join(map(str, too_large))}, above {MAX_SEED}")
     return result
 
 
@@ -134,8 +154,8 @@ def check_counts(n_workers: int | None, n_threads: int | None, n_eval_episodes: 
     :param n_eval_episodes: ``--n-eval-episodes``
     :return: one message per count below 1
     """
-    counts = {"--n-workers": n_workers, "--n-threads": n_threads, "--n-eval-episodes": n_eval_episodes}
-    return [f"{option} must be at least 1, got {value}" for option, value in counts.items() if value is not None and value < 1]
+    counts = {"n_workers": n_workers, "n_threads": n_threads, "n_eval_episodes": n_eval_episodes}
+    return [f"`{field}` must be at least 1, got {value}" for field, value in counts.items() if value is not None and value < 1]
 
 
 def parse_hyperparams(
@@ -152,7 +172,7 @@ def parse_hyperparams(
     result: dict[str, dict[str, Any]] = {algo: {} for algo in algos}
     for item in values or ():
         algo, _, _ = item.partition(":")
-        parsed = _parse_override(item, "--hyperparams", item)
+        parsed = _parse_override(item, "hyperparams", item)
         if isinstance(parsed, str) or algo not in result:
             message = parsed if isinstance(parsed, str) else _not_in_algos(item, algo, algos)
             if errors is None:
@@ -176,23 +196,23 @@ def _not_in_algos(item: str, algo: str, algos: Sequence[str]) -> str:
     known = zoo_algorithm_classes()
     if algo in known:
         typos = [name for name in algos if name not in known and did_you_mean(name, [algo])]
-        typo = f" ({typos[0]!r} there looks like a typo of {algo!r})" if typos else f": add {algo} to --algos"
-        return f"--hyperparams: {item!r} is for {algo}, which is not in --algos {list(algos)}{typo}"
-    return f"--hyperparams: {item!r} is for {algo!r}, not one of --algos {list(algos)}{did_you_mean(algo, [*algos, *known])}"
+        typo = f" ({typos[0]!r} there looks like a typo of {algo!r})" if typos else f": add {algo} to `algos`"
+        return f"`hyperparams`: {item!r} is for {algo}, which is not in `algos` {list(algos)}{typo}"
+    return f"`hyperparams`: {item!r} is for {algo!r}, not one of `algos` {list(algos)}{did_you_mean(algo, [*algos, *known])}"
 
 
-def _parse_override(override: str, option: str, item: str) -> dict[str, Any] | str:
+def _parse_override(override: str, field: str, item: str) -> dict[str, Any] | str:
     """
     ``ALGO:KEY=VALUE`` read into ``{KEY: VALUE}`` (VALUE as YAML), or what is wrong with it.
 
     :param override: the ``ALGO:KEY=VALUE`` text
-    :param option: the option it comes from, for the message
-    :param item: the option's whole item, for the message
+    :param field: the setting it comes from (``hyperparams``, ``variants``), for the message
+    :param item: the setting's whole item, for the message
     :return: ``{KEY: VALUE}``, or the message
     """
     target, sep, value = override.partition("=")
     algo, colon, key = target.partition(":")
-    form = "NAME=ALGO:KEY=VALUE" if option == "--variant" else "ALGO:KEY=VALUE"
+    form = "NAME=ALGO:KEY=VALUE" if field == "variants" else "ALGO:KEY=VALUE"
     # name what is missing: "meso:" lacks its KEY, it is not a value that is not YAML
     if not colon:
         missing = "ALGO: before KEY" if sep else ":KEY=VALUE"
@@ -201,16 +221,16 @@ def _parse_override(override: str, option: str, item: str) -> dict[str, Any] | s
     else:
         missing = "" if sep else "=VALUE"
     if missing:
-        return f"{option}: {item!r} is not {form} (no {missing})"
+        return f"`{field}`: {item!r} is not {form} (no {missing})"
     try:
         parsed = yaml.safe_load(value)
     except yaml.YAMLError as error:
         first_line = str(error).splitlines()[0]
-        return f"{option}: the value of {item!r} is not valid YAML ({first_line})"
+        return f"`{field}`: the value of {item!r} is not valid YAML ({first_line})"
     if isinstance(parsed, str) and (number := _as_number(parsed)) is not None:
         # YAML 1.1, which the zoo's files are read with, takes 1e2 or 3e-4 (no dot, or no exponent sign) as text
         return (
-            f"{option}: the value {value!r} of {item!r} reads as the text {parsed!r}, not a number (YAML 1.1 needs "
+            f"`{field}`: the value {value!r} of {item!r} reads as the text {parsed!r}, not a number (YAML 1.1 needs "
             f"a dot and a signed exponent): write {_yaml_number(number)}"
         )
     return {key: parsed}
@@ -251,26 +271,26 @@ def parse_variants(
     for item in values or ():
         name, sep, rest = item.partition("=")
         algo = rest.partition(":")[0]
-        overrides = _parse_override(rest, "--variant", item)
+        overrides = _parse_override(rest, "variants", item)
         if not sep or not name:
-            message = f"--variant: {item!r} is not NAME=ALGO:KEY=VALUE (no {'NAME' if sep else '=ALGO:KEY=VALUE'})"
+            message = f"`variants`: {item!r} is not NAME=ALGO:KEY=VALUE (no {'NAME' if sep else '=ALGO:KEY=VALUE'})"
         elif not VARIANT_NAME.fullmatch(name):
             message = (
-                f"--variant: the name {name!r} is not a folder name: letters, digits and _ . - only, starting "
+                f"`variants`: the name {name!r} is not a folder name: letters, digits and _ . - only, starting "
                 "with a letter or digit"
             )
         elif len(name.encode()) > MAX_NAME_BYTES:
             message = (
-                f"--variant: the name {name[:40]!r}... is {len(name.encode())} bytes long, longer than a folder name "
+                f"`variants`: the name {name[:40]!r}... is {len(name.encode())} bytes long, longer than a folder name "
                 f"may be ({MAX_NAME_BYTES}): give a shorter name"
             )
         elif name.lower() in map(str.lower, algos):
-            message = f"--variant: the name {name!r} is one of --algos {list(algos)}: give the variant its own name"
+            message = f"`variants`: the name {name!r} is one of `algos` {list(algos)}: give the variant its own name"
         elif isinstance(overrides, str):
             message = overrides
         else:
             if name in result and result[name][0] != algo:
-                message = f"--variant: {name!r} is given as a variant of both {result[name][0]!r} and {algo!r}"
+                message = f"`variants`: {name!r} is given as a variant of both {result[name][0]!r} and {algo!r}"
             else:
                 result.setdefault(name, (algo, {}))[1].update(overrides)
                 continue

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
 import functools
 import json
 import os
@@ -30,9 +31,11 @@ from typing import Any
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeElapsedColumn
+from rich.text import Text
 
 from sb3_meso.experiments.arguments import GridError
+from sb3_meso.experiments.cost import time_left
 from sb3_meso.experiments.grid import duplicate_runs, estimated_cost
 from sb3_meso.experiments.runner import (
     COMMITTED,
@@ -91,14 +94,35 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-class _Reporter:
-    """Grid progress: a rich progress bar (runs done, elapsed, time left) and one line per finished run."""
+class _TimeLeftColumn(ProgressColumn):
+    """The progress bar's time left: the reporter's estimate from the runs left and the rates measured so far."""
 
-    def __init__(self, todo: Sequence[RunSpec], n_done_before: int, n_at_stage: int, console: Console):
+    def __init__(self, reporter: _Reporter):
+        super().__init__()
+        self.reporter = reporter
+
+    def render(self, task: Task) -> Text:
+        left = self.reporter.seconds_left()
+        return Text("-:--:--" if left is None else str(datetime.timedelta(seconds=round(left))), style="progress.remaining")
+
+
+class _Reporter:
+    """
+    Grid progress: a rich progress bar (runs done, elapsed, time left) and one line per finished run. The time left
+    is :func:`~sb3_meso.experiments.cost.time_left`'s, from the runs not finished and the seconds per unit of
+    :func:`~sb3_meso.experiments.grid.estimated_cost` that the finished runs took.
+    """
+
+    def __init__(self, todo: Sequence[RunSpec], n_done_before: int, n_at_stage: int, console: Console, n_workers: int):
         self.console = console
         self.total = len(todo)
-        self.cost_left = sum(estimated_cost(spec) for spec in todo)
-        self.cost_done = 0.0
+        self.n_workers = n_workers
+        self.pending = list(todo)
+        # id(run): (run, when it started); by id, since a run's hyperparameters may hold lists, which do not hash
+        self.running: dict[int, tuple[RunSpec, float]] = {}
+        self.finished_runs: list[tuple[str, float, float]] = []
+        # the progress bar's refresh thread reads what the main thread records
+        self.lock = threading.Lock()
         self.start = time.perf_counter()
         self.done = 0
         self.progress = Progress(
@@ -108,7 +132,7 @@ class _Reporter:
             TextColumn("runs"),
             TimeElapsedColumn(),
             TextColumn("left"),
-            TimeRemainingColumn(),
+            _TimeLeftColumn(self),
             console=console,
         )
         self.task = self.progress.add_task("grid", total=self.total)
@@ -124,22 +148,44 @@ class _Reporter:
     def __exit__(self, *exc: Any) -> None:
         self.progress.__exit__(*exc)
 
+    def started(self, spec: RunSpec) -> None:
+        """A run has started (the local backend says when; a dask run stays pending until it ends)."""
+        with self.lock:
+            self.pending.remove(spec)
+            self.running[id(spec)] = (spec, time.perf_counter())
+
+    def seconds_left(self) -> float | None:
+        """The time the runs not finished still take (``None``: no run has finished, so no rate is measured)."""
+        now = time.perf_counter()
+        with self.lock:
+            return time_left(
+                [(spec.label, estimated_cost(spec)) for spec in self.pending],
+                [(spec.label, estimated_cost(spec), now - started) for spec, started in self.running.values()],
+                list(self.finished_runs),
+                self.n_workers,
+            )
+
     def finished(self, spec: RunSpec, info: dict[str, Any]) -> None:
         self.done += 1
+        took = info.get("wall_time_s")
+        with self.lock:
+            if self.running.pop(id(spec), None) is None:  # a run that ended without a start being said (dask)
+                self.pending.remove(spec)
+            # a failed run's time says nothing of how long the others take
+            if info.get("status") in ("ok", "paused") and took:
+                self.finished_runs.append((spec.label, estimated_cost(spec), float(took)))
         self.progress.advance(self.task)
         elapsed = time.perf_counter() - self.start
-        # time left from the cost of the runs left (the grid runs the expensive ones first)
-        self.cost_done += estimated_cost(spec)
-        self.cost_left -= estimated_cost(spec)
-        left = elapsed / self.cost_done * max(self.cost_left, 0.0)
+        left = self.seconds_left()
         # escape: an error's text ("[Errno 28] ...", a path "[/...") is not markup
         error = escape(str(info.get("error", "")))
         status = {"ok": "[green]ok[/green]", "paused": f"[cyan]paused at step {info.get('paused_at')}[/cyan]"}.get(
             str(info.get("status")), f"[red]FAILED[/red] {error}"
         )
+        left_text = "time left not measured yet" if left is None else f"about {left / 60:.1f} min left"
         self.console.print(
             f"[{self.done}/{self.total}] {escape(spec.name)}: {status} ({info.get('wall_time_s', 0.0):.0f}s); "
-            f"elapsed {elapsed / 60:.1f} min, about {left / 60:.1f} min left",
+            f"elapsed {elapsed / 60:.1f} min, {left_text}",
             highlight=False,
         )
 
@@ -239,6 +285,7 @@ def _run_processes(
                     name=f"sb3-meso {spec.name}",
                 )
                 process.start()
+                reporter.started(spec)
                 sender.close()  # the worker's end: if it dies, the parent reads the end of the pipe
                 running[process.sentinel] = (process, spec, receiver)
             for sentinel in wait(list(running)):
@@ -395,7 +442,7 @@ def run_grid(
     if backend not in ("local", "dask"):
         raise ValueError(f"backend must be 'local' or 'dask', got {backend!r}")
     if n_workers is not None and n_workers < 1:
-        raise GridError(f"--n-workers must be at least 1, got {n_workers}")
+        raise GridError(f"`n_workers` must be at least 1, got {n_workers}")
     if duplicates := duplicate_runs(specs):
         raise GridError("; ".join(duplicates))
     start = time.perf_counter()
@@ -409,8 +456,8 @@ def run_grid(
             raise GridError(
                 f"{results_dir} holds finished runs with other settings than this grid's in the same cell (env x "
                 f"algorithm or variant), and the runs of a cell are pooled, so they must share one configuration: "
-                f"{'; '.join(conflicts)}. To train the new settings, give them a new results folder (--results-dir) "
-                "or a name of their own (--variant NAME=ALGO:KEY=VALUE); to redo those runs with them, delete the runs."
+                f"{'; '.join(conflicts)}. To train the new settings, give them a new results folder (`results_dir`) "
+                "or a name of their own (`variants` NAME=ALGO:KEY=VALUE); to redo those runs with them, delete the runs."
             )
         todo = []
         for spec in specs:
@@ -432,9 +479,11 @@ def run_grid(
             if checkpoint_dir is None and scheduler_address is None:
                 checkpoint_dir = store.root / DASK_CHECKPOINTS_DIR
             todo = [_with_checkpoint_dir(spec, checkpoint_dir) for spec in todo]
-        with _sigterm_interrupts(), _Reporter(todo, len(summary.skipped), len(summary.at_stage), console) as reporter:
+        n_workers = n_workers or available_cores()
+        reporter = _Reporter(todo, len(summary.skipped), len(summary.at_stage), console, n_workers)
+        with _sigterm_interrupts(), reporter:
             if todo and backend == "local":
-                _run_processes(todo, store, min(n_workers or available_cores(), len(todo)), summary, reporter)
+                _run_processes(todo, store, min(n_workers, len(todo)), summary, reporter)
             elif todo:
                 _run_dask(todo, store, scheduler_address, n_workers, summary, reporter)
     summary.wall_time_s = time.perf_counter() - start
@@ -454,7 +503,7 @@ def _run_dask(
         from distributed import as_completed as dask_as_completed
     except ImportError as e:  # pragma: no cover
         raise BackendUnavailable(
-            "--backend dask needs dask.distributed: pip install '.[dask]' in a clone of this repository"
+            "`backend` dask needs dask.distributed: pip install '.[dask]' in a clone of this repository"
         ) from e
 
     def outcome(future: Any, spec: RunSpec) -> dict[str, Any]:

@@ -13,6 +13,13 @@ log and exit signal. The grid is resumable: a finished run whose files match its
 run that was interrupted (only its ``.partial`` folder exists) or whose files are damaged starts again from scratch,
 and a run that failed is reported at the end and tried again by the next invocation.
 
+Every algorithm of an env trains one budget: the given ``--n-timesteps``, or the largest of the zoo's budgets among
+the env's algorithms, rounded up to whole rollouts (:mod:`~sb3_meso.experiments.budgets`); the log names each
+algorithm whose zoo budget differs. Before any run starts, the grid's estimated compute is printed
+(:mod:`~sb3_meso.experiments.cost`), and a grid estimated above an hour runs only with ``--yes`` (or when the user
+says so at a terminal). Library messages name settings by their fields (`` `n_timesteps` ``); this command shows
+its options in their place.
+
 Before any run starts, a run that cannot train within its budget (``learning_starts`` at or above it, a rollout
 longer than it) is refused unless ``--allow-untrained``, and so is a budget that is not a whole number of a run's
 rollouts (SB3 would train past it); each env gets one evaluation schedule for every algorithm, which, where not
@@ -28,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from typing import NoReturn
 
@@ -36,6 +44,7 @@ from rich.markup import escape
 
 from sb3_meso.experiments.arguments import (
     GridError,
+    as_options,
     check_counts,
     parse_algo_seeds,
     parse_hyperparams,
@@ -43,6 +52,7 @@ from sb3_meso.experiments.arguments import (
     parse_variants,
 )
 from sb3_meso.experiments.backends import DASK_CHECKPOINTS_DIR, BackendUnavailable, available_cores, run_grid
+from sb3_meso.experiments.cost import GridCost, grid_cost
 from sb3_meso.experiments.evaluation import (
     DEFAULT_EVAL_FREQ,
     DEFAULT_N_EVAL_EPISODES,
@@ -59,7 +69,11 @@ from sb3_meso.experiments.grid import (
     unrunnable_here,
     validate_grid,
 )
+from sb3_meso.experiments.spec import RunSpec
 from sb3_meso.experiments.store import LOG_FILE, ResultsFolderBusy, ResultsFolderUnusable, ResultsStore
+
+# A grid estimated to take longer than this runs only with --yes (or when the user says so at a terminal)
+CONFIRM_ABOVE_S = 3600.0
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -120,6 +134,7 @@ def make_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--variant",
+        dest="variants",
         nargs="+",
         metavar="NAME=ALGO:KEY=VALUE",
         help="also run a variant NAME of ALGO with KEY changed, e.g. meso-pathwise=meso:forward_kl_gradient=pathwise "
@@ -130,6 +145,12 @@ def make_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run the runs that cannot train within their budget (an off-policy learning_starts at or above it, a "
         "rollout longer than it), which are otherwise refused before any run starts",
+    )
+    parser.add_argument(
+        "--yes",
+        action="store_true",
+        help=f"run a grid whose estimated time (printed before any run) is above {CONFIRM_ABOVE_S / 3600:g} h without "
+        "asking (without a terminal, or with CI=true, such a grid is otherwise refused)",
     )
     parser.add_argument("--results-dir", default="benchmarks/results/grid", help="output folder (default: %(default)s)")
     parser.add_argument("--n-workers", type=int, default=None, help="parallel runs (default: one per core)")
@@ -160,11 +181,53 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _options() -> dict[str, str]:
+    """:return: ``{field: option}``: the option of ``sb3-meso compare`` that gives each setting the library names."""
+    return {action.dest: action.option_strings[0] for action in make_parser()._actions if action.option_strings}
+
+
+def _shown(message: str) -> str:
+    """A library message as this command shows it: its settings named by their options (``--n-timesteps``)."""
+    return as_options(message, _options())
+
+
+def _reached(results_dir: str, specs: list[RunSpec]) -> dict[tuple[str, str, int], int | None]:
+    """
+    :param results_dir: the grid's results folder
+    :param specs: the grid's runs
+    :return: the step each run the folder holds has reached: a finished run's budget, a paused run's stage
+        (``None``: a damaged run, which starts again)
+    """
+    store = ResultsStore(results_dir)
+    if not store.root.is_dir():
+        return {}
+    return {spec.key: stored.reached for spec in specs if (stored := store.read(*spec.key)) is not None}
+
+
+def _confirm(console: Console, cost: GridCost) -> None:
+    """
+    Go on with a grid estimated above :data:`CONFIRM_ABOVE_S` only if the user says so: asked at a terminal,
+    refused (exit status 2) without one or under ``CI=true``.
+    """
+    hours = f"about {cost.wall_seconds / 3600:.1f} h, above {CONFIRM_ABOVE_S / 3600:g} h"
+    if os.environ.get("CI", "").lower() == "true" or not sys.stdin.isatty():
+        console.print(
+            f"sb3-meso compare: nothing was run: the grid's estimated time is {hours}; give --yes to run it, or "
+            "fewer runs or steps (--seeds, --envs, --n-timesteps, --until)",
+            highlight=False,
+            markup=False,
+        )
+        sys.exit(2)
+    if input(f"The grid's estimated time is {hours}. Run it? [y/N] ").strip().lower() not in ("y", "yes"):
+        console.print("sb3-meso compare: nothing was run", highlight=False)
+        sys.exit(2)
+
+
 def _refuse(console: Console, errors: list[str]) -> NoReturn:
     """Print what is wrong with the command (nothing was run) and exit with status 2."""
     console.print("sb3-meso compare: nothing was run; fix these first:", highlight=False)
     for error in errors:
-        console.print(f"  - {error}", highlight=False, markup=False, soft_wrap=True)
+        console.print(f"  - {_shown(error)}", highlight=False, markup=False, soft_wrap=True)
     sys.exit(2)
 
 
@@ -195,7 +258,7 @@ def main(argv: list[str] | None = None) -> None:
                 "checkpoints stay there until the next stage"
             )
     hyperparams = parse_hyperparams(args.hyperparams, args.algos, errors)
-    variants = parse_variants(args.variant, args.algos, errors)
+    variants = parse_variants(args.variants, args.algos, errors)
     errors += validate_grid(args.algos, args.envs, hyperparams, variants)
     if args.backend == "local":
         errors += unrunnable_here(hyperparams, variants)
@@ -205,7 +268,7 @@ def main(argv: list[str] | None = None) -> None:
     n_workers = args.n_workers or cores
     n_threads = args.n_threads or max(1, cores // n_workers)
     try:
-        n_timesteps = parse_per_env(args.n_timesteps, args.envs, 0, "--n-timesteps")
+        n_timesteps = parse_per_env(args.n_timesteps, args.envs, 0, "n_timesteps")
         specs = build_grid(
             algos=args.algos,
             envs=args.envs,
@@ -228,9 +291,15 @@ def main(argv: list[str] | None = None) -> None:
         _refuse(console, plan.refusals)
     specs = [dataclasses.replace(spec, until=args.until or 0) for spec in plan.specs]
     for warning in plan.warnings:
-        console.print(f"[yellow]warning[/yellow]: {escape(warning)}", highlight=False)
+        console.print(f"[yellow]warning[/yellow]: {escape(_shown(warning))}", highlight=False)
+    for budget in plan.budgets.values():
+        console.print(_shown(budget.describe()), highlight=False, markup=False)
     for env, evaluation in plan.evaluations.items():
-        console.print(evaluation.describe(env), highlight=False, markup=False)
+        console.print(_shown(evaluation.describe(env)), highlight=False, markup=False)
+    cost = grid_cost(specs, plan.hyperparams, plan.evaluations, n_workers, _reached(args.results_dir, specs))
+    console.print(cost.describe(), highlight=False, markup=False)
+    if cost.wall_seconds > CONFIRM_ABOVE_S and not args.yes:
+        _confirm(console, cost)
     console.print(
         f"{len(specs)} runs ({len(args.algos) + len(variants)} algos and variants x {len(args.envs)} envs x seeds), "
         f"backend {args.backend}, "
@@ -244,7 +313,7 @@ def main(argv: list[str] | None = None) -> None:
     except (ResultsFolderBusy, ResultsFolderUnusable, GridError) as error:
         _refuse(console, [str(error)])
     except BackendUnavailable as error:
-        sys.exit(str(error))
+        sys.exit(_shown(str(error)))
     except KeyboardInterrupt as interrupt:
         console.print(
             f"sb3-meso compare: interrupted ({str(interrupt) or 'SIGINT'}); finished runs are kept, the runs in "

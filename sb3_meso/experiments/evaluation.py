@@ -76,7 +76,7 @@ class EvaluationPlan:
         elif self.chosen:
             how = f"{' and '.join(sorted(self.chosen))} chosen to keep evaluation to at most {MAX_EVAL_SHARE:.0%}"
         else:
-            how = "--eval-freq and --n-eval-episodes as given"
+            how = "`eval_freq` and `n_eval_episodes` as given"
         episodes = f"{self.n_eval_episodes} episode{'s' if self.n_eval_episodes != 1 else ''}"
         line = f"evaluation on {env_id}: every {self.eval_freq} steps, {episodes} each"
         if self.eval_steps is None:
@@ -126,7 +126,7 @@ def plan_evaluations(
     :return: ``{env: plan}``
     :raises GridError: an ``--eval-freq`` item is not ``N`` or ``ENV=N``
     """
-    parsed = parse_per_env(eval_freq, envs, DEFAULT_EVAL_FREQ, "--eval-freq", minimum=1)
+    parsed = parse_per_env(eval_freq, envs, DEFAULT_EVAL_FREQ, "eval_freq", minimum=1)
     # an item N gives every env its interval, ENV=N one env
     named = {item.rpartition("=")[0] for item in eval_freq or ()}
     given = {env: parsed[env] for env in envs if "" in named or env in named}
@@ -171,20 +171,20 @@ def evaluation_warnings(plans: dict[str, EvaluationPlan], n_envs: dict[str, dict
             if plan.chosen:
                 why = "even one episode at the start and one at the end cost more on so short a budget"
             else:
-                why = "fewer episodes (--n-eval-episodes) or a longer interval (--eval-freq) cost less"
+                why = "fewer episodes (`n_eval_episodes`) or a longer interval (`eval_freq`) cost less"
             warnings.append(
                 f"evaluation on {env} costs {plan.share:.0%} of the {plan.budget} training steps, above "
                 f"{MAX_EVAL_SHARE:.0%}: {why}"
             )
         if plan.budget and plan.eval_freq > plan.budget:
             warnings.append(
-                f"--eval-freq {plan.eval_freq} exceeds the {plan.budget}-step budget of {env}: only the evaluations at "
+                f"`eval_freq` {plan.eval_freq} exceeds the {plan.budget}-step budget of {env}: only the evaluations at "
                 "the start and the final one"
             )
         for label, count in sorted((n_envs or {}).get(env, {}).items()):
             if count > 1 and plan.eval_freq % count:
                 warnings.append(
-                    f"--eval-freq {plan.eval_freq} on {env} is not a multiple of n_envs {count} of {label}, which steps "
+                    f"`eval_freq` {plan.eval_freq} on {env} is not a multiple of n_envs {count} of {label}, which steps "
                     f"{count} envs at once: {label} is evaluated at its first step at or after each multiple of "
                     f"{plan.eval_freq}, the others at the multiple"
                 )

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from sb3_meso.experiments.arguments import GridError, did_you_mean, parse_per_env, zoo_algorithm_classes
+from sb3_meso.experiments.budgets import EnvBudget, equal_budgets
 from sb3_meso.experiments.evaluation import (
     DEFAULT_EVAL_FREQ,
     DEFAULT_N_EVAL_EPISODES,
@@ -72,7 +73,7 @@ def _check_env(env_id: str) -> str | None:
     try:
         gym.spec(env_id)
     except gym.error.Error as error:
-        return f"--envs: {error}"
+        return f"`envs`: {error}"
     return None
 
 
@@ -103,15 +104,15 @@ def validate_grid(
     errors = []
     classes = zoo_algorithm_classes()
     variants = variants or {}
-    for option, algo in [*(("--algos", a) for a in algos), *(("--variant", a) for a, _ in variants.values())]:
+    for field, algo in [*(("algos", a) for a in algos), *(("variants", a) for a, _ in variants.values())]:
         if algo not in classes:
             hint = did_you_mean(algo, classes)
-            errors.append(f"{option}: unknown algorithm {algo!r}{hint}; known: {', '.join(sorted(classes))}")
+            errors.append(f"`{field}`: unknown algorithm {algo!r}{hint}; known: {', '.join(sorted(classes))}")
     known = {name.lower() for name in classes}
     for name, (algo, _) in variants.items():
         # "sac=meso:beta=0" would label MeSO runs "sac" in the results and the report
         if name.lower() in known:
-            errors.append(f"--variant: the name {name!r} (a variant of {algo}) is an algorithm's name: give it its own")
+            errors.append(f"`variants`: the name {name!r} (a variant of {algo}) is an algorithm's name: give it its own")
     errors += [error for env_id in envs if (error := _check_env(env_id)) is not None]
     for label, (algo, overrides) in labelled_overrides(hyperparams, variants).items():
         if algo in classes and overrides:
@@ -137,10 +138,10 @@ def hyperparameter_problems(label: str, algo: str, algo_class: type, overrides: 
     if unknown:
         which = label if label == algo else f"{label} ({algo})"
         keys = ", ".join(f"{key!r}{did_you_mean(key, accepted | ZOO_KEYS)}" for key in unknown)
-        problems.append(f"--hyperparams: {which} does not take {keys}")
+        problems.append(f"`hyperparams`: {which} does not take {keys}")
     check = getattr(algo_class, "check_parameters", None)
     if check is not None:
-        problems += [f"--hyperparams: {label}: {message}" for message in check(**overrides)]
+        problems += [f"`hyperparams`: {label}: {message}" for message in check(**overrides)]
     return problems
 
 
@@ -158,7 +159,7 @@ def unrunnable_here(
     if th.ops.mkldnn._is_mkldnn_bf16_supported():
         return []
     return [
-        f"--hyperparams: {label}: bf16_matmul=True, but this machine's CPU has no bf16 matrix instructions (AMX or "
+        f"`hyperparams`: {label}: bf16_matmul=True, but this machine's CPU has no bf16 matrix instructions (AMX or "
         "AVX-512-BF16), so its runs would fail; run the grid on a CPU that has them (or on dask workers that do)"
         for label, (_, overrides) in labelled_overrides(hyperparams, variants).items()
         if overrides.get("bf16_matmul") is True
@@ -174,12 +175,16 @@ class GridPlan:
     :param evaluations: each env's evaluation schedule
     :param refusals: why the grid cannot run as given (empty when it can)
     :param warnings: what is unusual about it, and runs anyway
+    :param budgets: each env's budget, the same for all its runs (:func:`~sb3_meso.experiments.budgets.equal_budgets`)
+    :param hyperparams: each cell's hyperparameters, ``{(label, env_id): hyperparameters}``, where the zoo finds them
     """
 
     specs: list[RunSpec]
     evaluations: dict[str, EvaluationPlan]
     refusals: list[str]
     warnings: list[str]
+    budgets: dict[str, EnvBudget] = dataclasses.field(default_factory=dict)
+    hyperparams: dict[tuple[str, str], dict[str, Any]] = dataclasses.field(default_factory=dict)
 
 
 def plan_grid(
@@ -190,10 +195,13 @@ def plan_grid(
     allow_untrained: bool = False,
 ) -> GridPlan:
     """
-    Check a grid against the hyperparameters its runs will use, before any run starts (:func:`check_training`),
-    and give each env its evaluation schedule (:func:`plan_evaluations`), the same for every algorithm.
+    Give every run of an env one budget (:func:`~sb3_meso.experiments.budgets.equal_budgets`: the given one, or
+    where none is, the zoo's largest among the env's algorithms, rounded up to whole collections), check the grid
+    against the hyperparameters its runs will use, before any run starts (:func:`check_training`), and give each env
+    its evaluation schedule (:func:`plan_evaluations`), the same for every algorithm.
 
-    :param specs: the grid's runs (:func:`build_grid`; their evaluation settings are replaced)
+    :param specs: the grid's runs (:func:`build_grid`; their budgets where ``0``, and their evaluation settings, are
+        replaced)
     :param envs: the grid's environments
     :param eval_freq: ``--eval-freq`` items (``None``: chosen)
     :param n_eval_episodes: ``--n-eval-episodes`` (``None``: chosen)
@@ -201,8 +209,11 @@ def plan_grid(
     :return: the runs, the schedules, the refusals and the warnings
     :raises GridError: an ``--eval-freq`` item is not ``N`` or ``ENV=N``
     """
-    parse_per_env(eval_freq, envs, DEFAULT_EVAL_FREQ, "--eval-freq", minimum=1)  # refused before the zoo is read
+    parse_per_env(eval_freq, envs, DEFAULT_EVAL_FREQ, "eval_freq", minimum=1)  # refused before the zoo is read
     cells = cell_hyperparams(specs)
+    specs, equal = equal_budgets(specs, cells)
+    resolved = {(spec.label, spec.env_id): spec for spec in specs}
+    cells = {cell: (resolved[cell], hyperparams) for cell, (_, hyperparams) in cells.items()}
     refusals, warnings = check_training(specs, cells, allow_untrained)
     env_budgets: dict[str, set[int]] = {env: set() for env in envs}
     n_envs: dict[str, dict[str, int]] = {env: {} for env in envs}
@@ -225,7 +236,8 @@ def plan_grid(
         )
         for spec in specs
     ]
-    return GridPlan(planned, evaluations, refusals, warnings)
+    hyperparams = {cell: hyperparams for cell, (_, hyperparams) in cells.items()}
+    return GridPlan(planned, evaluations, refusals, warnings, equal, hyperparams)
 
 
 def build_grid(
@@ -304,7 +316,7 @@ def duplicate_runs(specs: Sequence[RunSpec]) -> list[str]:
     counts = Counter(spec.relative_dir() for spec in specs)
     names = {spec.relative_dir(): spec.name for spec in specs}
     return [
-        f"{names[folder]} is asked for {count} times (check --seeds, --algo-seeds, --algos, --envs): one run folder "
+        f"{names[folder]} is asked for {count} times (check `seeds`, `algo_seeds`, `algos`, `envs`): one run folder "
         "holds one run"
         for folder, count in counts.items()
         if count > 1

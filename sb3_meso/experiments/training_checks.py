@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from sb3_meso.experiments.arguments import zoo_algorithm_classes
@@ -47,20 +47,29 @@ def run_budget(spec: RunSpec, hyperparams: dict[str, Any]) -> int:
         return 0
 
 
-def _setting(algo_class: type, hyperparams: dict[str, Any], key: str) -> Any:
-    """A hyperparameter of a run: its value in ``hyperparams``, or the algorithm's default."""
+def setting(algo_class: type, hyperparams: Mapping[str, Any], key: str) -> Any:
+    """
+    A hyperparameter of a run: its value in ``hyperparams``, or the algorithm's default.
+
+    :param algo_class: the run's algorithm
+    :param hyperparams: its hyperparameters
+    :param key: the hyperparameter
+    :return: the value (``None``: neither gives one)
+    """
     if key in hyperparams:
         return hyperparams[key]
     parameter = inspect.signature(algo_class.__init__).parameters.get(key)
     return None if parameter is None or parameter.default is inspect.Parameter.empty else parameter.default
 
 
-def _steps_per_collection(algo_class: type, hyperparams: dict[str, Any]) -> tuple[int, str] | None:
+def steps_per_collection(algo_class: type, hyperparams: dict[str, Any]) -> tuple[int, str] | None:
     """
     The environment steps a run collects between two updates, which SB3 completes even past the budget, with how
     they come about: an on-policy rollout (``n_steps`` x ``n_envs``), or an off-policy ``train_freq`` in steps
     times ``n_envs``.
 
+    :param algo_class: the run's algorithm
+    :param hyperparams: its hyperparameters (:func:`cell_hyperparams`)
     :return: ``(steps, explanation)``, or ``None`` where it is not a fixed number of steps (a ``train_freq`` in
         episodes, an algorithm that is neither on- nor off-policy)
     """
@@ -69,10 +78,10 @@ def _steps_per_collection(algo_class: type, hyperparams: dict[str, Any]) -> tupl
 
     n_envs = int(hyperparams.get("n_envs", 1))
     if issubclass(algo_class, OnPolicyAlgorithm):
-        n_steps = int(_setting(algo_class, hyperparams, "n_steps"))
+        n_steps = int(setting(algo_class, hyperparams, "n_steps"))
         return n_steps * n_envs, f"its rollouts are n_steps {n_steps} x n_envs {n_envs} = {n_steps * n_envs} steps"
     if issubclass(algo_class, OffPolicyAlgorithm):
-        train_freq = _setting(algo_class, hyperparams, "train_freq")
+        train_freq = setting(algo_class, hyperparams, "train_freq")
         frequency, unit = (train_freq, "step") if isinstance(train_freq, int) else tuple(train_freq)
         if unit != "step" or frequency * n_envs == 1:
             return None
@@ -83,8 +92,8 @@ def _steps_per_collection(algo_class: type, hyperparams: dict[str, Any]) -> tupl
 
 
 def _rollout_fix(label: str, algo: str, key: str, value: int) -> str:
-    """The option that sets one hyperparameter of a cell: ``--hyperparams`` for an algorithm, ``--variant`` for a variant."""
-    return f"--hyperparams {algo}:{key}={value}" if label == algo else f"--variant {label}={algo}:{key}={value}"
+    """The setting of one hyperparameter of a cell: ``hyperparams`` for an algorithm, ``variants`` for a variant."""
+    return f"`hyperparams` {algo}:{key}={value}" if label == algo else f"`variants` {label}={algo}:{key}={value}"
 
 
 def _n_steps_dividing(budget: int, n_envs: int, n_steps: int) -> int | None:
@@ -133,22 +142,22 @@ def check_training(
         run = f"{label} on {env}"
 
         def budget_option(steps: int, env: str = env) -> str:
-            return f"--n-timesteps {steps}" if n_envs_in_grid == 1 else f"--n-timesteps {env}={steps}"
+            return f"`n_timesteps` {steps}" if n_envs_in_grid == 1 else f"`n_timesteps` {env}={steps}"
 
         untrained = None
-        batch_size = _setting(algo_class, hyperparams, "batch_size")
+        batch_size = setting(algo_class, hyperparams, "batch_size")
         if isinstance(batch_size, int | float) and not isinstance(batch_size, bool) and batch_size < 1:
             refusals.append(
                 f"{run}: batch_size {batch_size} is below 1, so no gradient step could take a sample; give at least 1 "
                 f"({_rollout_fix(label, spec.algo, 'batch_size', 256)})"
             )
             continue
-        learning_starts = _setting(algo_class, hyperparams, "learning_starts")
-        collection = _steps_per_collection(algo_class, hyperparams)
+        learning_starts = setting(algo_class, hyperparams, "learning_starts")
+        collection = steps_per_collection(algo_class, hyperparams)
         n_envs = int(hyperparams.get("n_envs", 1))
         n_steps = None  # an on-policy n_steps whose rollouts divide the budget, to suggest
         if collection is not None and issubclass(algo_class, OnPolicyAlgorithm):
-            n_steps = _n_steps_dividing(budget, n_envs, int(_setting(algo_class, hyperparams, "n_steps")))
+            n_steps = _n_steps_dividing(budget, n_envs, int(setting(algo_class, hyperparams, "n_steps")))
         if issubclass(algo_class, OffPolicyAlgorithm) and learning_starts is not None and learning_starts >= budget:
             learning_starts = int(learning_starts)
             untrained = (
@@ -182,7 +191,7 @@ def check_training(
                 )
         if untrained is not None:
             if allow_untrained:
-                warnings.append(f"{untrained.replace(' cannot train', ' will not train', 1)}; run anyway (--allow-untrained)")
+                warnings.append(f"{untrained.replace(' cannot train', ' will not train', 1)}; run anyway (`allow_untrained`)")
             else:
-                refusals.append(f"{untrained}, or run it anyway (--allow-untrained)")
+                refusals.append(f"{untrained}, or run it anyway (`allow_untrained`)")
     return refusals, warnings
