@@ -284,4 +284,5 @@ def test_the_readmes_comparison_runs_in_under_an_hour(tmp_path, capsys, no_runs)
     assert "warning" not in out and len(no_runs) == 12 and {spec.n_timesteps for spec in no_runs} == {8192}
     # the estimate the README quotes
     assert "estimated compute: 12 runs, 98,304 env steps (and at most 24,000 evaluating), 73,968 gradient steps" in out
-    assert "98,304 env steps" in (ROOT / "README.md").read_text() and "73,968 gradient steps" in out
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert "12 runs, 98,304 env steps, 73,968 gradient steps" in readme
