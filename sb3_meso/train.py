@@ -110,10 +110,11 @@ def hyperparameter_problem(args: argparse.Namespace) -> str | None:
     """
     from rl_zoo3.utils import ALGOS
 
+    from sb3_meso.experiments.arguments import as_options
     from sb3_meso.experiments.grid import hyperparameter_problems
 
     problems = hyperparameter_problems(args.algo, args.algo, ALGOS[args.algo], args.hyperparams)
-    return "; ".join(problems) if problems else None
+    return as_options("; ".join(problems), {"hyperparams": "--hyperparams"}) if problems else None
 
 
 def environment_problem(args: argparse.Namespace) -> str | None:
