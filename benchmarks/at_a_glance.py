@@ -5,20 +5,25 @@ between the lines ``<!-- at-a-glance:start -->`` and ``<!-- at-a-glance:end -->`
     python benchmarks/at_a_glance.py           # rewrite README.md's block
     python benchmarks/at_a_glance.py --check   # exit 1 if README.md's block is not what it would write
 
-It reads each grid's committed ``claims.csv`` (the claims tables as data: the rows across tasks, which ``sb3-meso
-report`` computes with rliable, and the pairs without runs) and ``summary.csv`` (the steps each task ran), so it
-needs no training and no install: the standard library only.
+It reads each grid's committed ``report.json`` (the report's numbers as data, which ``sb3-meso report`` writes:
+the claims rows across tasks, computed with rliable, the pairs without runs, and the summary table's steps) through
+:func:`sb3_meso.experiments.report_data.read_report_data`, so it needs no training and no install: the standard
+library only.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+# Run as a script from anywhere, without an install: the package's reader of report.json needs the standard library only
+sys.path.insert(0, str(ROOT))
+
+from sb3_meso.experiments.report_data import ReportData, across_tasks, read_report_data, task_steps  # noqa: E402
+
 README = ROOT / "README.md"
 RESULTS = Path("benchmarks") / "results"
 # The committed grids whose reports have the section across tasks, in the order of the README
@@ -28,22 +33,16 @@ START, END = "<!-- at-a-glance:start -->", "<!-- at-a-glance:end -->"
 RETURN_MEASURE = "final_return"
 
 
-def budget(summary: Path) -> tuple[str, int]:
+def budget(data: ReportData) -> tuple[str, int]:
     """
-    :param summary: a grid's ``summary.csv``
+    :param data: a grid's report's numbers
     :return: the steps its runs were read at, as a share of the paper's 1M steps, and the schedule they ran on
         (``0.5-0.8% (5k-8k steps), each its own schedule``: each task's steps are the fewest any algorithm ran on
         it, since PPO completes its last rollout past them; a run's schedule is its budget ``n_timesteps``, over
-        which alpha' anneals, recorded from the ``schedule`` column on, and equal to the steps in grids written
-        before it), and its number of tasks
+        which alpha' anneals), and its number of tasks
     """
-    steps: dict[str, int] = {}
-    schedules: dict[str, int] = {}
-    with summary.open(newline="") as file:
-        for row in csv.DictReader(file):
-            steps[row["env"]] = min(int(row["timesteps"]), steps.get(row["env"], sys.maxsize))
-            schedule = int(row.get("schedule") or row["timesteps"])
-            schedules[row["env"]] = min(schedule, schedules.get(row["env"], sys.maxsize))
+    per_task = task_steps(data.summary)
+    steps = [read for read, _ in per_task.values()]
 
     def share(n: int) -> str:
         return f"{100 * n / PAPER_STEPS:g}"
@@ -55,27 +54,31 @@ def budget(summary: Path) -> tuple[str, int]:
         low, high = min(values), max(values)
         return text(low) if low == high else f"{text(low)}-{text(high)}"
 
-    read = f"{span(list(steps.values()), share)}% ({span(list(steps.values()), thousands)} steps)"
-    if all(steps[env] >= schedules[env] for env in steps):
-        return f"{read}, each its own schedule", len(steps)
-    return f"{read} of a {span(list(schedules.values()), thousands)}-step schedule", len(steps)
+    read = f"{span(steps, share)}% ({span(steps, thousands)} steps)"
+    if all(read >= schedule for read, schedule in per_task.values()):
+        return f"{read}, each its own schedule", len(per_task)
+    schedules = [schedule for _, schedule in per_task.values()]
+    return f"{read} of a {span(schedules, thousands)}-step schedule", len(per_task)
 
 
-def return_verdicts(claims: Path) -> list[str]:
+def return_verdicts(data: ReportData) -> list[str]:
     """
-    :param claims: a grid's ``claims.csv``
+    :param data: a grid's report's numbers
     :return: per claims pair, its probability of improvement on final return across tasks with its CI and verdict
         (``P(meso > sac) = 0.520 [0.300, 0.740]: **inconclusive**``), or why it has none (``meso vs td3: no finished
         runs of `td3```)
     """
     verdicts = []
-    with claims.open(newline="") as file:
-        for row in csv.DictReader(file):
-            if row["verdict"] == "no claims table":
-                verdicts.append(f"`{row['algo']}` vs `{row['baseline']}`: {row['numbers']}")
-            elif row["task"].startswith("across ") and row["measure"] == RETURN_MEASURE:
-                # "P(a > b) = 0.5 [0.2, 0.8] (2 tasks, 5 vs 5 seeds per task)": the seeds go, the CI stays
-                verdicts.append(f"{row['numbers'].split(' (', 1)[0]}: **{row['verdict']}**")
+    for row in across_tasks(data, RETURN_MEASURE):
+        if row["verdict"] == "no claims table":
+            verdicts.append(f"`{row['algo']}` vs `{row['baseline']}`: {row['numbers']}")
+        elif row["probability"] is None:
+            verdicts.append(f"{row['numbers']}: **{row['verdict']}**")
+        else:
+            low, high = row["probability_low"], row["probability_high"]
+            ci = f" [{low:.3f}, {high:.3f}]" if low is not None else ""
+            # The return claim is that A's is higher
+            verdicts.append(f"P({row['algo']} > {row['baseline']}) = {row['probability']:.3f}{ci}: **{row['verdict']}**")
     return verdicts
 
 
@@ -96,8 +99,9 @@ def block() -> str:
     ]
     for grid in GRIDS:
         folder = RESULTS / grid
-        share, tasks = budget(ROOT / folder / "summary.csv")
-        verdicts = return_verdicts(ROOT / folder / "claims.csv") or ["no claims pair"]
+        data = read_report_data(ROOT / folder)
+        share, tasks = budget(data)
+        verdicts = return_verdicts(data) or ["no claims pair"]
         lines.append(f"| [`{grid}`]({folder.as_posix()}/) | {share} | {tasks} | {'<br>'.join(verdicts)} |")
     return "\n".join(lines)
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_meso.experiments.runs import load_runs
+from sb3_meso.experiments.runs import Run, load_runs
 from sb3_meso.experiments.statistics import t_interval
 
 ENT_COEF_LINE = re.compile(r"^\|\s+ent_coef\s+\|\s+(\S+)\s+\|")
@@ -31,21 +31,21 @@ def last_ent_coef(log_file: Path) -> float:
     return values[-1]
 
 
-def rows_of(runs: list[dict[str, Any]], label: str, algo: str) -> list[dict[str, Any]]:
+def rows_of(runs: list[Run], label: str, algo: str) -> list[dict[str, Any]]:
     rows = []
-    for run in sorted((r for r in runs if r["algo"] == algo), key=lambda r: (r["env_id"], r["seed"])):
-        final = run["evaluations"].iloc[-1]
-        if int(final["timesteps"]) != int(run["n_timesteps"]):
-            raise ValueError(f"{run['path']}: last evaluation at {final['timesteps']}, budget {run['n_timesteps']}")
+    for run in sorted((r for r in runs if r.algo == algo), key=lambda r: (r.env_id, r.seed)):
+        final = run.evaluations.iloc[-1]
+        if int(final["timesteps"]) != run.n_timesteps:
+            raise ValueError(f"{run.path}: last evaluation at {final['timesteps']}, budget {run.n_timesteps}")
         rows.append(
             {
-                "env": run["env_id"],
+                "env": run.env_id,
                 "variant": label,
-                "seed": run["seed"],
+                "seed": run.seed,
                 "return": float(final["mean_return"]),
                 "policy_std": float(final["policy_std"]),
                 "action_diff": float(final["action_smoothness"]),
-                "ent_coef": last_ent_coef(run["path"] / "log.txt"),
+                "ent_coef": last_ent_coef(run.path / "log.txt"),
             }
         )
     return rows
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
         *rows_of(pathwise_runs, "MeSO pathwise", "meso"),
         *rows_of(pathwise_runs, "SAC", "sac"),
     ]
-    failed = [*score_failed, *(r for r in pathwise_failed if r["algo"] in ("meso", "sac"))]
+    failed = [*score_failed, *(r for r in pathwise_failed if r.algo in ("meso", "sac"))]
     print(
         "| env | variant | seeds | final return, mean [95% t-interval] | policy std per seed (mean) | "
         "mean abs. action difference per seed (mean) | final ent_coef per seed (mean) |"
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"{per_seed(columns['ent_coef'], '.3f')} ({np.mean(columns['ent_coef']):.3f}) |"
             )
     for run in failed:
-        print(f"\nFAILED: {run['algo']} {run['env_id']} seed {run['seed']}: {run.get('error', 'see its log.txt')}")
+        print(f"\nFAILED: {run.algo} {run.env_id} seed {run.seed}: {run.error or 'see its log.txt'}")
     for path, problems in [*score_incomplete, *pathwise_incomplete]:
         print(f"\nLEFT OUT (incomplete or damaged): {path}: {'; '.join(problems)}")
 

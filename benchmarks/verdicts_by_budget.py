@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_meso.experiments.claims import CLAIMS, claim_rows, comparisons
-from sb3_meso.experiments.runs import did_not_train, load_runs
+from sb3_meso.experiments.runs import load_runs
 
 
 def claim_verdicts(
@@ -32,12 +32,12 @@ def claim_verdicts(
         folder left out, one line each
     """
     runs, failed, left_out = load_runs(folder)
-    runs = [run for run in runs if run["env_id"] in envs and not did_not_train(run)]
+    runs = [run for run in runs if run.env_id in envs and not run.did_not_train]
     missing = [
         f"{env}/{name}"
         for env in envs
         for name in (algo, baseline)
-        if not any(run["env_id"] == env and run["algo"] == name for run in runs)
+        if not any(run.env_id == env and run.algo == name for run in runs)
     ]
     if missing:
         raise SystemExit(f"{folder}: no finished runs of {', '.join(missing)}")
@@ -49,7 +49,7 @@ def claim_verdicts(
     for row in totals:
         verdicts[("across tasks", row.claim.text)] = ("", row.verdict, row.numbers)
     notes = [f"{path}: {'; '.join(problems)}" for path, problems in left_out if any(env in str(path) for env in envs)]
-    notes += [f"{info['path']}: failed" for info in failed if info.get("env_id") in envs]
+    notes += [f"{run.path}: failed" for run in failed if run.env_id in envs]
     return verdicts, notes
 
 

@@ -14,6 +14,8 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
 from sb3_meso.experiments import compare
+from sb3_meso.experiments.runs import Run
+from sb3_meso.experiments.spec import RunSpec
 from sb3_meso.experiments.store import RUN_FILE
 
 # The faults the compare tests inject (tests/hooks/compare_faults.py): in this process, and, through PYTHONPATH's
@@ -187,3 +189,27 @@ def write_run_folder(root: Path, info: dict, rows: list[dict], action_diffs: dic
     if action_diffs is not None:
         pd.DataFrame(action_diffs).to_csv(run / ACTION_DIFFS_FILE, index=False)
     return run
+
+
+def hand_made_run(evaluations: pd.DataFrame, **fields) -> Run:
+    """
+    A :class:`~sb3_meso.experiments.runs.Run` built by hand around ``evaluations``: read at its last evaluation, of
+    ``meso`` on ``T`` seed 0 unless ``fields`` say otherwise.
+    """
+    last = int(evaluations["timesteps"].iloc[-1])
+    defaults = dict(env_id="T", algo="meso", zoo_algo="meso", seed=0, path=Path("T/meso/seed_0"), action_diffs=None)
+    return Run(**{**defaults, "stage": last, "reached": last, "n_timesteps": last, **fields}, evaluations=evaluations)
+
+
+# A grid run that trains in seconds: SAC on Pendulum-v1 for 200 steps, evaluated every 100 on one episode
+TINY_SPEC = RunSpec(
+    "sac",
+    "Pendulum-v1",
+    seed=0,
+    n_timesteps=200,
+    eval_freq=100,
+    n_eval_episodes=1,
+    hyperparams=(("learning_starts", 100),),
+    save_model=False,
+    device="cpu",
+)

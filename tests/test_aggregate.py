@@ -12,13 +12,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import write_run_folder
+from conftest import hand_made_run, write_run_folder
 
 from sb3_meso.experiments import aggregate, report
 from sb3_meso.experiments import figures as figures_module
 from sb3_meso.experiments.claims import CLAIMS, claim_rows, comparisons
 from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR, band_note, policy_families
 from sb3_meso.experiments.reference_scores import ReferenceScore
+from sb3_meso.experiments.report_data import REPORT_DATA_FILE, ReportDataError, across_tasks, read_report_data
 from sb3_meso.experiments.runs import load_runs
 from sb3_meso.experiments.tables import steps_text
 
@@ -280,7 +281,7 @@ def test_band_note():
 
 def test_policy_std_panels_keep_each_kind_of_policy_apart():
     runs = [
-        {"algo": algo, "zoo_algo": base}
+        hand_made_run(pd.DataFrame({"timesteps": [0]}), algo=algo, zoo_algo=base)
         for algo, base in [
             ("meso", "meso"),
             ("sac", "sac"),
@@ -326,7 +327,7 @@ def test_trained_steps_and_runs_that_did_not_train(tmp_path, few_reps):
         ["sac", 1, True],
         ["td3", 1, False],
     ]
-    assert steps_text([{"seed": 0, "trained_steps": 100}, {"seed": 1}], "trained_steps") == "100 (not recorded for seed 1)"
+    assert steps_text([(0, 100), (1, None)]) == "100 (not recorded for seed 1)"
 
 
 # --- the evidence at a glance (benchmarks/at_a_glance.py) -----------------------------------------------------
@@ -345,15 +346,56 @@ def test_at_a_glance_reads_the_return_row_across_tasks(tmp_path, few_reps):
     at_a_glance = _at_a_glance()
     _two_task_grid(tmp_path)
     report.write_report(tmp_path, claims=[("meso", "sac"), ("meso", "td3")])
-    (verdict, missing) = at_a_glance.return_verdicts(tmp_path / report.CLAIMS_FILE)
+    (verdict, missing) = at_a_glance.return_verdicts(read_report_data(tmp_path))
     assert re.fullmatch(r"P\(meso > sac\) = 0\.640 \[\d\.\d{3}, \d\.\d{3}\]: \*\*(holds|inconclusive)\*\*", verdict), verdict
     assert missing == "`meso` vs `td3`: no finished runs of `td3`"
     # T1 and T2 ran 200 steps: 0.02% of the paper's 1M
-    assert at_a_glance.budget(tmp_path / report.SUMMARY_FILE) == ("0.02% (0.2k steps), each its own schedule", 2)
+    assert at_a_glance.budget(read_report_data(tmp_path)) == ("0.02% (0.2k steps), each its own schedule", 2)
     readme = f"intro\n{at_a_glance.START}\nold\n{at_a_glance.END}\nrest\n"
     assert at_a_glance.with_block(readme, "new") == f"intro\n{at_a_glance.START}\nnew\n{at_a_glance.END}\nrest\n"
     with pytest.raises(SystemExit):
         at_a_glance.with_block("no markers", "new")
+
+
+def test_report_json_holds_the_report_s_tables_unrounded(tmp_path, few_reps):
+    _two_task_grid(tmp_path)
+    report.write_report(tmp_path, claims=[("meso", "sac"), ("meso", "td3")])
+    data = read_report_data(tmp_path)
+    assert data.runs == {"finished": 20, "paused": 0, "failed": 0, "left_out": 0}
+    summary = pd.read_csv(tmp_path / report.SUMMARY_FILE)
+    assert [(row["env"], row["algo"], row["n_seeds"]) for row in data.summary] == [
+        ("T1", "meso", 5),
+        ("T1", "sac", 5),
+        ("T2", "meso", 5),
+        ("T2", "sac", 5),
+    ]
+    # summary.csv and claims.csv write 16 significant digits, report.json every digit of the float
+    for column in ("final_return_mean", "ci_low", "ci_high", "wall_time_s"):
+        assert [row[column] for row in data.summary] == pytest.approx(summary[column].tolist(), rel=1e-15), column
+    # meso on T1 ends at 10 .. 50 (a 200-step run's final window starts at step 180: its last evaluation alone)
+    assert data.summary[0]["final_return_mean"] == 30.0
+    claims = pd.read_csv(tmp_path / report.CLAIMS_FILE)
+    # The verdicts as text ("n/a" too, which pandas would read as a missing value); a pair without runs has no task
+    texts = pd.read_csv(tmp_path / report.CLAIMS_FILE, keep_default_na=False)
+    keys = ["task", "measure", "verdict"]
+    in_json = [tuple(row[key] or "" for key in keys) for row in data.claims]
+    assert in_json == list(texts[keys].itertuples(index=False, name=None))
+    (across, missing) = across_tasks(data, "final_return")
+    # The probability of improvement unrounded, as the numbers round it
+    assert across["numbers"].startswith(
+        f"P(meso > sac) = {across['probability']:.3f} [{across['probability_low']:.3f}, {across['probability_high']:.3f}]"
+    )
+    assert across["welch_p"] is None and missing["verdict"] == "no claims table" and missing["probability"] is None
+    per_task = next(row for row in data.claims if row["task"].startswith("T1") and row["measure"] == "final_return")
+    assert per_task["welch_p"] == pytest.approx(claims.loc[claims["task"] == per_task["task"], "welch_p"].iloc[0], rel=1e-15)
+
+
+def test_a_missing_or_foreign_report_json_is_refused_with_the_fix(tmp_path):
+    with pytest.raises(ReportDataError, match=f"{REPORT_DATA_FILE}: cannot be read .*; regenerate it: sb3-meso report"):
+        read_report_data(tmp_path)
+    (tmp_path / REPORT_DATA_FILE).write_text('{"format": 0}')
+    with pytest.raises(ReportDataError, match="format 0, not 1; regenerate it"):
+        read_report_data(tmp_path)
 
 
 # --- verdicts at several budgets, side by side (benchmarks/verdicts_by_budget.py) ----------------------------

@@ -1,6 +1,7 @@
 """Smoke tests: each benchmark script runs end to end for a few steps and prints its figures."""
 
 import csv
+import re
 import runpy
 import sys
 from pathlib import Path
@@ -13,6 +14,10 @@ from sb3_meso import MeSO
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 # The eager variants: the compiled ones are timed once, in test_step_time_smoke (compilation takes seconds).
 EAGER = ["SB3 SAC", "MeSO (SB3 layout, eager)", "MeSO (ensemble, eager)"]
+
+
+# A line of learn_time.py's table: "MeSO (SB3 layout, eager)    812.3 steps/s  0.951x SB3 SAC's speed ..."
+LEARN_TIME_LINE = re.compile(r"^(?P<name>.+?)\s+(?P<fps>\d+\.\d) steps/s\s+(?P<ratio>\d+\.\d+)x SB3 SAC's speed")
 
 
 def run_script(name: str, argv: list[str], monkeypatch) -> None:
@@ -29,16 +34,40 @@ def variant_lines(out: str, env_id: str = "HalfCheetah-v5") -> dict[str, list[fl
     return lines
 
 
-def test_step_time_smoke(monkeypatch, capsys):
-    run_script("step_time.py", ["--steps", "2", "--rounds", "1", "--warmup", "1", "--batch-sizes", "32"], monkeypatch)
+def assert_ratios_match(runs: dict[str, list[float]], baseline: str) -> None:
+    """Each printed ratio is its printed ms/step over the baseline's, to the rounding of the printed figures."""
+    base_ms = runs[baseline][0]
+    for name, (ms, ratio, _) in runs.items():
+        # ms/step is printed to 0.005, the ratio to 0.0005
+        tolerance = (0.005 / ms + 0.005 / base_ms) * (ms / base_ms) + 0.0005
+        assert abs(ratio - ms / base_ms) <= tolerance, (name, ms, base_ms, ratio)
+
+
+def step_time_script(models: dict[str, object]) -> dict[str, object]:
+    """step_time.py's namespace, its ``prepare`` recording each variant's model in ``models``."""
+    script = runpy.run_path(str(BENCHMARKS / "step_time.py"))
+    prepare = script["prepare"]
+
+    def recording_prepare(name: str, *args, **kwargs):
+        models[name] = prepare(name, *args, **kwargs)
+        return models[name]
+
+    script["prepare"] = recording_prepare
+    return script
+
+
+def test_step_time_smoke(capsys):
+    models = {}
+    script = step_time_script(models)
+    script["main"](["--steps", "2", "--rounds", "1", "--warmup", "1", "--batch-sizes", "32"])
     out = capsys.readouterr().out
     runs = variant_lines(out)
-    assert list(runs) == runpy.run_path(str(BENCHMARKS / "step_time.py"))["DEFAULT_VARIANTS"]
-    for name, (ms, ratio, first_step_s) in runs.items():
-        assert ms > 0 and ratio > 0 and first_step_s > 0, name
+    assert list(runs) == list(models) == script["DEFAULT_VARIANTS"]
     assert runs["SB3 SAC"][1] == 1.0
-    # The compiled variants' first step includes the compilation
-    assert runs["MeSO (ensemble, compiled)"][2] > 10 * runs["MeSO (ensemble, eager)"][2]
+    assert_ratios_match(runs, "SB3 SAC")
+    # Each variant timed the update it is named for: the compiled ones through torch.compile, the eager ones not
+    meso = {name: model.uses_compiled_update for name, model in models.items() if name.startswith("MeSO")}
+    assert meso == {name: "compiled" in name for name in meso} and any(meso.values())
     assert "torch thread" in out
 
 
@@ -48,7 +77,7 @@ def test_step_time_family_against_parents(monkeypatch, capsys):
     run_script("step_time.py", [*argv, "--variants", *family], monkeypatch)
     runs = variant_lines(capsys.readouterr().out)
     assert list(runs) == family and runs["sb3-contrib TQC"][1] == 1.0
-    assert all(ms > 0 for ms, _, _ in runs.values())
+    assert_ratios_match(runs, "sb3-contrib TQC")
 
 
 def test_step_time_net_arch(monkeypatch, capsys):
@@ -81,13 +110,25 @@ def test_step_time_clocks(monkeypatch, capsys, clock):
 
 
 def test_learn_time_smoke(monkeypatch, capsys):
+    compiled = []
+    train = MeSO.train
+
+    def recording_train(self, *args, **kwargs):
+        compiled.append(self.uses_compiled_update)
+        return train(self, *args, **kwargs)
+
+    monkeypatch.setattr(MeSO, "train", recording_train)
     argv = ["--env", "Pendulum-v1", "--timesteps", "120", "--learning-starts", "60"]
     run_script("learn_time.py", [*argv, "--algos", "SB3 SAC", "MeSO (SB3 layout, eager)"], monkeypatch)
-    out = capsys.readouterr().out
-    assert "SB3 SAC" in out and "x SB3 SAC's speed" in out and "MeSO (SB3 layout, eager)" in out
-    # Eager steps compile nothing: their first train() call is not much slower than the others
-    compile_seconds = [float(line.split("compilation")[1].split()[0]) for line in out.splitlines() if "compilation" in line]
-    assert len(compile_seconds) == 2 and all(seconds < 1.0 for seconds in compile_seconds)
+    lines = [LEARN_TIME_LINE.match(line) for line in capsys.readouterr().out.splitlines() if "steps/s" in line]
+    assert [line["name"] for line in lines] == ["SB3 SAC", "MeSO (SB3 layout, eager)"]
+    # The eager variant trained once per step after learning_starts (120 - 60), every time without torch.compile
+    assert compiled == [False] * 60
+    # Each ratio is its printed speed over SAC's, to the rounding of the figures (0.05 steps/s, 0.0005)
+    sac_fps = float(lines[0]["fps"])
+    for line in lines:
+        fps, ratio = float(line["fps"]), float(line["ratio"])
+        assert abs(ratio - fps / sac_fps) <= (0.05 / fps + 0.05 / sac_fps) * (fps / sac_fps) + 0.0005, line[0]
 
 
 def test_bf16_gradients_writes_the_errors(monkeypatch, capsys, tmp_path):

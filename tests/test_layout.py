@@ -121,6 +121,69 @@ def test_the_checks_see_imports():
     assert "sb3_meso.common.compilation" in IMPORTS["sb3_meso.common.mixin"]
 
 
+# What the reading and planning side of experiments/ must not reach, through any chain of imports (function-level
+# ones included): the report and the store read results without the training stack (the callbacks load torch,
+# gymnasium and SB3), and planning a grid does not depend on running one
+FORBIDDEN = {
+    "sb3_meso.experiments.report": {"sb3_meso.callbacks"},
+    "sb3_meso.experiments.store": {"sb3_meso.callbacks"},
+    "sb3_meso.experiments.grid": {"sb3_meso.experiments.runner"},
+}
+
+
+def reachable(imports: dict[str, set[str]], module: str) -> set[str]:
+    """Every module of the package that ``module`` imports, directly or through others."""
+    seen: set[str] = set()
+    todo = [module]
+    while todo:
+        for target in imports[todo.pop()] - seen:
+            seen.add(target)
+            todo.append(target)
+    return seen
+
+
+def forbidden_arrows(imports: dict[str, set[str]]) -> list[str]:
+    return [
+        f"{module} reaches {target}"
+        for module, targets in FORBIDDEN.items()
+        for target in sorted(targets & reachable(imports, module))
+    ]
+
+
+def test_report_and_store_reach_no_callbacks_and_grid_no_runner():
+    assert forbidden_arrows(IMPORTS) == []
+    # The check sees an arrow two steps away
+    through_runs = {**IMPORTS, "sb3_meso.experiments.runs": IMPORTS["sb3_meso.experiments.runs"] | {"sb3_meso.callbacks"}}
+    assert forbidden_arrows(through_runs) == ["sb3_meso.experiments.report reaches sb3_meso.callbacks"]
+
+
+# Imported first in a fresh interpreter, with matplotlib's backend set beforehand to one the report does not use
+FRESH_IMPORT = """
+import sys, matplotlib
+matplotlib.use("svg")
+import sb3_meso.experiments.{module}
+watched = ("torch", "sb3_meso.callbacks", "sb3_meso.experiments.runner", "matplotlib.pyplot")
+loaded = [name for name in watched if name in sys.modules]
+print(loaded, matplotlib.get_backend())
+"""
+
+
+@pytest.mark.parametrize(
+    "module, loaded",
+    [
+        # The report draws on Figure objects: no pyplot, no backend switched at import
+        ("report", "[] svg"),
+        ("store", "[] svg"),
+        ("grid", "[] svg"),
+    ],
+)
+def test_importing_loads_no_training_stack_and_keeps_the_backend(module, loaded):
+    code = FRESH_IMPORT.format(module=module)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == loaded
+
+
 # Each module is imported first in a process of its own, forked from one that has loaded the third-party libraries
 # but no sb3_meso module: an import cycle inside the package shows as it would in a fresh interpreter, and the
 # children do not each pay for importing torch again.
@@ -186,6 +249,7 @@ NOT_TRAINING_CODE = {
     "experiments/plan.py",
     "experiments/reference_scores.py",
     "experiments/report.py",
+    "experiments/report_data.py",
     "experiments/runs.py",
     "experiments/statistics.py",
     "experiments/store.py",

@@ -1,15 +1,17 @@
 """``sb3-meso report --at`` and ``--threshold``: runs read at a stage of their schedule, against hand-computed values."""
 
+import dataclasses
 import json
 import math
 import re
 
 import pandas as pd
 import pytest
-from conftest import write_run_folder
+from conftest import hand_made_run, write_run_folder
 
 from sb3_meso.experiments import report
 from sb3_meso.experiments.claims import CLAIMS, seed_measures, steps_to_threshold
+from sb3_meso.experiments.report_data import read_report_data
 from sb3_meso.experiments.runs import load_runs, stage_text
 from sb3_meso.experiments.store import RUN_FILE
 
@@ -103,29 +105,22 @@ def test_a_finished_run_is_read_at_an_earlier_stage(tmp_path):
     for seed in range(5):
         write_paused_run(root, "meso", seed, returns, status="ok")
     runs, _, left_out = load_runs(root, at=300)
-    assert not left_out and {r["stage"] for r in runs} == {300}
-    assert [r["evaluations"]["mean_return"].iloc[-1] for r in runs] == [30] * 5
+    assert not left_out and {r.stage for r in runs} == {300}
+    assert [r.evaluations["mean_return"].iloc[-1] for r in runs] == [30] * 5
     # Its action differences are of step 1000, after the stage: not shown as the stage's
-    assert all(r["action_diffs"] is None for r in runs)
+    assert all(r.action_diffs is None for r in runs)
     runs, _, _ = load_runs(root)
-    assert stage_text(runs) == "" and all(r["action_diffs"] is not None for r in runs)
+    assert stage_text(runs) == "" and all(r.action_diffs is not None for r in runs)
 
 
 def test_steps_to_a_threshold_by_hand():
-    run = {"eval_freq": 100, "evaluations": pd.DataFrame({"timesteps": [0, 100, 200, 300], "mean_return": [1, 5, 3, 7]})}
+    run = hand_made_run(pd.DataFrame({"timesteps": [0, 100, 200, 300], "mean_return": [1, 5, 3, 7]}), eval_freq=100)
     assert steps_to_threshold(run, 5.0) == (100.0, False)
     assert steps_to_threshold(run, 6.0) == (300.0, False)
     # Never reached by step 300: censored at the next evaluation, 400
     assert steps_to_threshold(run, 8.0) == (400.0, True)
-    measures = seed_measures(
-        run
-        | {
-            "evaluations": run["evaluations"].assign(
-                **dict.fromkeys(["action_smoothness", "ctrl_reward", "policy_std", "q_min_mean"], 0.0)
-            )
-        },
-        [5.0, 8.0],
-    )
+    measured = run.evaluations.assign(**dict.fromkeys(["action_smoothness", "ctrl_reward", "policy_std", "q_min_mean"], 0.0))
+    measures = seed_measures(dataclasses.replace(run, evaluations=measured), [5.0, 8.0])
     assert (measures["steps_to_5"], measures["steps_to_8"]) == (100.0, 400.0)
 
 
@@ -147,8 +142,8 @@ def test_a_threshold_claim_with_censored_runs(staged_grid, tmp_path):
 
 def test_a_censored_run_ranks_after_one_that_reached_the_threshold_at_its_last_evaluation():
     frame = pd.DataFrame({"timesteps": [0, 100, 200], "mean_return": [0, 1, 9]})
-    reached_last = steps_to_threshold({"eval_freq": 100, "evaluations": frame}, 9.0)
-    never = steps_to_threshold({"eval_freq": 100, "evaluations": frame}, 10.0)
+    reached_last = steps_to_threshold(hand_made_run(frame, eval_freq=100), 9.0)
+    never = steps_to_threshold(hand_made_run(frame, eval_freq=100), 10.0)
     assert reached_last == (200.0, False) and never == (300.0, True) and never[0] > reached_last[0]
 
 
@@ -174,7 +169,7 @@ def test_a_threshold_on_a_task_without_runs_is_refused(staged_grid, tmp_path):
 
 def test_steps_to_threshold_is_nan_free():
     frame = pd.DataFrame({"timesteps": [0], "mean_return": [0.0]})
-    step, censored = steps_to_threshold({"evaluations": frame}, 1.0)
+    step, censored = steps_to_threshold(hand_made_run(frame), 1.0)
     assert censored and not math.isnan(step)
 
 
@@ -188,7 +183,7 @@ def test_at_a_glance_says_a_stage_is_of_a_longer_schedule(staged_grid, tmp_path)
     at_a_glance = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(at_a_glance)
     report.main([str(staged_grid), "--output-dir", str(tmp_path), "--at", "400"])
-    assert at_a_glance.budget(tmp_path / report.SUMMARY_FILE) == ("0.04% (0.4k steps) of a 1k-step schedule", 1)
+    assert at_a_glance.budget(read_report_data(tmp_path)) == ("0.04% (0.4k steps) of a 1k-step schedule", 1)
 
 
 def test_a_staged_run_s_wall_time_is_the_sum_of_its_stages_and_the_machines_are_named(tmp_path):

@@ -22,5 +22,6 @@ Reporting it:
 - :mod:`sb3_meso.experiments.statistics`, :mod:`~sb3_meso.experiments.tables`, :mod:`~sb3_meso.experiments.claims`:
   per task; :mod:`sb3_meso.experiments.aggregate`: across tasks (rliable's aggregates, Holm);
 - :mod:`sb3_meso.experiments.figures`, :mod:`~sb3_meso.experiments.files`: the figures and the written files;
-- :mod:`sb3_meso.experiments.report`: ``sb3-meso report``, which puts them together.
+- :mod:`sb3_meso.experiments.report`: ``sb3-meso report``, which puts them together;
+- :mod:`sb3_meso.experiments.report_data`: a report's numbers as data (``report.json``), read without pandas.
 """

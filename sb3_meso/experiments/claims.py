@@ -11,14 +11,13 @@ import math
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from sb3_meso.experiments import aggregate
 from sb3_meso.experiments.plan import AnalysisPlan
-from sb3_meso.experiments.runs import FINAL_WINDOW, control_per_step, final_return, stage_text
+from sb3_meso.experiments.runs import FINAL_WINDOW, Run, control_per_step, final_return, stage_text
 from sb3_meso.experiments.statistics import (
     MIN_SEEDS_FOR_CI,
     TEST_ALPHA,
@@ -77,7 +76,7 @@ def claim_names(thresholds: Sequence[float] = ()) -> list[str]:
     return [claim.measure for claim in CLAIMS] + [threshold_claim(t).measure for t in thresholds]
 
 
-def steps_to_threshold(run: dict[str, Any], threshold: float) -> tuple[float, bool]:
+def steps_to_threshold(run: Run, threshold: float) -> tuple[float, bool]:
     """
     The first evaluation step at which a run's mean return is at or above ``threshold``, and whether it is censored:
     a run that never reached it (by its stage) counts at the evaluation after its last one (``eval_freq`` later),
@@ -85,23 +84,17 @@ def steps_to_threshold(run: dict[str, Any], threshold: float) -> tuple[float, bo
 
     :return: the step, and ``True`` when the run did not reach the threshold
     """
-    evaluations = run["evaluations"]
+    evaluations = run.evaluations
     reached = evaluations.loc[evaluations["mean_return"] >= threshold, "timesteps"]
     if len(reached):
         return float(reached.iloc[0]), False
     timesteps = evaluations["timesteps"]
     # The run's evaluation interval (hand-made folders may not record it: then the last one's spacing)
-    interval = run.get("eval_freq") or (timesteps.iloc[-1] - timesteps.iloc[-2] if len(timesteps) > 1 else 1)
+    interval = run.eval_freq or (timesteps.iloc[-1] - timesteps.iloc[-2] if len(timesteps) > 1 else 1)
     return float(timesteps.iloc[-1] + interval), True
 
 
-def _learning_starts(run: dict[str, Any]) -> int:
-    hyperparams = run.get("hyperparams")
-    value = hyperparams.get("learning_starts", 0) if isinstance(hyperparams, dict) else 0
-    return int(value) if isinstance(value, int | float) and not isinstance(value, bool) else 0
-
-
-def q_spikiness(run: dict[str, Any]) -> float:
+def q_spikiness(run: Run) -> float:
     """
     The Q spikiness of a run (Fig. 7): the standard deviation of the changes of the replay batch's mean ``Qmin`` from
     one evaluation to the next (a spike is a large jump; a steady rise is not), over the evaluations after the
@@ -110,8 +103,8 @@ def q_spikiness(run: dict[str, Any]) -> float:
 
     :return: the spikiness; NaN with fewer than 3 evaluations left or at a mean level of 0
     """
-    evaluations = run["evaluations"]
-    after = evaluations[evaluations["timesteps"] > _learning_starts(run)].iloc[Q_WARMUP_EVALUATIONS:]
+    evaluations = run.evaluations
+    after = evaluations[evaluations["timesteps"] > run.learning_starts].iloc[Q_WARMUP_EVALUATIONS:]
     q_values = after["q_min_mean"].dropna().to_numpy(dtype=np.float64)
     q_changes = np.diff(q_values)
     if len(q_changes) < 2 or not np.mean(np.abs(q_values)) > 0:
@@ -119,14 +112,14 @@ def q_spikiness(run: dict[str, Any]) -> float:
     return float(np.std(q_changes) / np.mean(np.abs(q_values)))
 
 
-def seed_measures(run: dict[str, Any], thresholds: Sequence[float] = ()) -> dict[str, float]:
+def seed_measures(run: Run, thresholds: Sequence[float] = ()) -> dict[str, float]:
     """
     One run's value of each claim's measure: the return over its final window (:func:`final_return`) and at its last
     evaluation alone (``final_return_last``); the last evaluation's action smoothness, control reward (the episode
     sum) and control reward per step (the episode sum over the mean episode length), and policy std; the Q spikiness
     (:func:`q_spikiness`); and the steps to each return threshold given (:func:`steps_to_threshold`).
     """
-    final = run["evaluations"].iloc[-1]
+    final = run.evaluations.iloc[-1]
     return {
         "final_return": final_return(run),
         "final_return_last": float(final["mean_return"]),
@@ -159,6 +152,8 @@ class ClaimRow:
     :param planned: whether the analysis plan names the cell (False: exploratory)
     :param in_family: whether Holm's correction covers it (the planned cells; without a plan, every judged cell)
     :param holm: the Holm-corrected verdict, filled in once the whole family is known
+    :param estimate: a row across tasks' probability of improvement (None for the per-task rows, and when it cannot
+        be computed)
     """
 
     task: str
@@ -169,6 +164,7 @@ class ClaimRow:
     planned: bool = False
     in_family: bool = False
     holm: str = "-"
+    estimate: aggregate.Estimate | None = None
 
 
 def claim_verdict(
@@ -198,7 +194,7 @@ def claim_verdict(
 
 
 def claim_rows(
-    runs: Sequence[dict[str, Any]],
+    runs: Sequence[Run],
     algo: str,
     baseline: str,
     comparison: ComparisonOf,
@@ -218,13 +214,11 @@ def claim_rows(
     :return: the per-task rows and the aggregate rows
     """
     rows = []
-    envs = sorted({r["env_id"] for r in runs})
+    envs = sorted({r.env_id for r in runs})
     for env in envs:
-        env_runs = [r for r in runs if r["env_id"] == env]
+        env_runs = [r for r in runs if r.env_id == env]
         env_thresholds = [t for name, t in thresholds if name == env]
-        cells = {
-            name: sorted((r for r in env_runs if r["algo"] == name), key=lambda r: r["seed"]) for name in (algo, baseline)
-        }
+        cells = {name: sorted((r for r in env_runs if r.algo == name), key=lambda r: r.seed) for name in (algo, baseline)}
         group = {name: [seed_measures(r, env_thresholds) for r in cell] for name, cell in cells.items()}
         if not group[algo] or not group[baseline]:
             rows.append(
@@ -232,10 +226,10 @@ def claim_rows(
             )
             continue
         # The runs of both sides share seeds (and so their evaluation seeds): the paired test applies
-        paired = [r["seed"] for r in cells[algo]] == [r["seed"] for r in cells[baseline]]
+        paired = [r.seed for r in cells[algo]] == [r.seed for r in cells[baseline]]
         pair_runs = [*cells[algo], *cells[baseline]]
         stage = stage_text(pair_runs)
-        steps = stage or f"{max(int(r['evaluations']['timesteps'].iloc[-1]) for r in pair_runs)} steps"
+        steps = stage or f"{max(int(r.evaluations['timesteps'].iloc[-1]) for r in pair_runs)} steps"
         judged: list[tuple[Claim, float | None]] = [(claim, None) for claim in CLAIMS]
         judged += [(threshold_claim(t), t) for t in env_thresholds]
         for claim, threshold in judged:
@@ -254,7 +248,9 @@ def claim_rows(
             in_family = tests is not None and (planned or plan is None)
             rows.append(ClaimRow(f"{env} ({steps})", claim, verdict, numbers, tests, planned, in_family))
     totals = [
-        ClaimRow(f"across {len(envs)} task{'s' * (len(envs) > 1)}", claim, result.verdict, result.text)
+        ClaimRow(
+            f"across {len(envs)} task{'s' * (len(envs) > 1)}", claim, result.verdict, result.text, estimate=result.estimate
+        )
         for claim in CLAIMS
         for result in [comparison(algo, baseline, claim)]
     ]
@@ -302,7 +298,7 @@ def claims_table(rows: Sequence[ClaimRow], totals: Sequence[ClaimRow], algo: str
     return [*lines, ""]
 
 
-def comparisons(runs: Sequence[dict[str, Any]], family_size: int = 1) -> ComparisonOf:
+def comparisons(runs: Sequence[Run], family_size: int = 1) -> ComparisonOf:
     """
     ``comparison(algo, baseline, claim)``: the claim's probability of improvement across every task of ``runs``
     (:func:`~sb3_meso.experiments.aggregate.compare`), each computed once (the claims table and the table of pairs
@@ -310,10 +306,10 @@ def comparisons(runs: Sequence[dict[str, Any]], family_size: int = 1) -> Compari
 
     :param family_size: how many rows across tasks the report judges, for their Bonferroni correction
     """
-    tasks = sorted({r["env_id"] for r in runs})
+    tasks = sorted({r.env_id for r in runs})
     measures: dict[tuple[str, str], list[dict[str, float]]] = defaultdict(list)
-    for run in sorted(runs, key=lambda r: r["seed"]):
-        measures[(run["env_id"], run["algo"])].append(seed_measures(run))
+    for run in sorted(runs, key=lambda r: r.seed):
+        measures[(run.env_id, run.algo)].append(seed_measures(run))
     cache: dict[tuple[str, str, str, bool], aggregate.Comparison] = {}
 
     def comparison(algo: str, baseline: str, claim: Claim) -> aggregate.Comparison:
@@ -345,7 +341,7 @@ def plan_text(plan: AnalysisPlan | None, plan_problem: str) -> str:
 
 
 def claims_lines(
-    runs: Sequence[dict[str, Any]],
+    runs: Sequence[Run],
     pairs: Sequence[tuple[str, str]],
     comparison: ComparisonOf,
     thresholds: Sequence[tuple[str, float]] = (),
@@ -429,6 +425,10 @@ CLAIMS_COLUMNS = (
 )
 
 
+# The claims tables' data (report.json): claims.csv's columns, and a row across tasks' probability of improvement
+CLAIMS_DATA_COLUMNS = (*CLAIMS_COLUMNS, "probability", "probability_low", "probability_high")
+
+
 def claims_frame(rows: Sequence[tuple[str, str, ClaimRow]]) -> pd.DataFrame:
     """
     The claims tables as data (``claims.csv``): one row per pair, task and claim, with the unrounded numbers of its
@@ -438,7 +438,8 @@ def claims_frame(rows: Sequence[tuple[str, str, ClaimRow]]) -> pd.DataFrame:
     :param rows: ``(algorithm, baseline, row)``
     :return: columns ``algo, baseline, task, measure, claim, plan`` (``planned``, ``exploratory`` or ``outside the
         family``), ``verdict, holm, numbers, difference, low, high, detectable, welch_p, permutation_p,
-        permutation_exact, paired_p``
+        permutation_exact, paired_p`` (those of ``claims.csv``), and ``probability, probability_low,
+        probability_high`` (a row across tasks' probability of improvement and its 95% CI; NaN for the others)
     """
     records = []
     for algo, baseline, row in rows:
@@ -458,5 +459,7 @@ def claims_frame(rows: Sequence[tuple[str, str, ClaimRow]]) -> pd.DataFrame:
         tests = dataclasses.asdict(row.tests) if row.tests is not None else {}
         for key in ("difference", "low", "high", "detectable", "welch_p", "permutation_p", "permutation_exact", "paired_p"):
             record[key] = tests.get(key, math.nan)
+        estimate = row.estimate or aggregate.Estimate(math.nan)
+        record |= {"probability": estimate.point, "probability_low": estimate.low, "probability_high": estimate.high}
         records.append(record)
-    return pd.DataFrame(records, columns=list(CLAIMS_COLUMNS))
+    return pd.DataFrame(records, columns=list(CLAIMS_DATA_COLUMNS))

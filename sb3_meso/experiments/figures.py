@@ -23,6 +23,7 @@ from matplotlib.ticker import EngFormatter
 
 from sb3_meso.experiments import aggregate
 from sb3_meso.experiments.files import write_file
+from sb3_meso.experiments.runs import Run
 from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, t_interval
 from sb3_meso.experiments.tables import algo_order
 
@@ -50,17 +51,15 @@ def heatmap_file(env_id: str) -> str:
     return "fig5_action_diffs_" + re.sub(r"[^\w.-]", "_", env_id, flags=re.ASCII) + ".png"
 
 
-def _curves(runs: Sequence[dict[str, Any]], column: str) -> dict[tuple[str, str], pd.DataFrame]:
+def _curves(runs: Sequence[Run], column: str) -> dict[tuple[str, str], pd.DataFrame]:
     """
     ``{(env, algo): DataFrame(timesteps, mean, low, high)}`` of ``column`` over seeds, at timesteps all seeds have:
     the band is the 95% t-interval of the mean where ``MIN_SEEDS_FOR_CI`` seeds or more have a value, their range below.
     """
     result = {}
-    for env, algo in sorted({(r["env_id"], r["algo"]) for r in runs}):
-        group = [r for r in runs if r["env_id"] == env and r["algo"] == algo]
-        wide = pd.concat(
-            [r["evaluations"].set_index("timesteps")[column].rename(r["seed"]) for r in group], axis=1, join="inner"
-        )
+    for env, algo in sorted({(r.env_id, r.algo) for r in runs}):
+        group = [r for r in runs if r.env_id == env and r.algo == algo]
+        wide = pd.concat([r.evaluations.set_index("timesteps")[column].rename(r.seed) for r in group], axis=1, join="inner")
         wide = wide.dropna(how="all")
         if wide.empty:
             continue
@@ -73,11 +72,11 @@ def _curves(runs: Sequence[dict[str, Any]], column: str) -> dict[tuple[str, str]
     return result
 
 
-def _seed_counts(runs: Sequence[dict[str, Any]]) -> dict[tuple[str, str], int]:
+def _seed_counts(runs: Sequence[Run]) -> dict[tuple[str, str], int]:
     """The number of runs of each ``(env, algo)`` cell."""
     counts: dict[tuple[str, str], int] = defaultdict(int)
     for run in runs:
-        counts[(run["env_id"], run["algo"])] += 1
+        counts[(run.env_id, run.algo)] += 1
     return dict(counts)
 
 
@@ -109,7 +108,7 @@ POLICY_FAMILIES = (
 )
 
 
-def policy_families(runs: Sequence[dict[str, Any]]) -> list[tuple[str, list[str]]]:
+def policy_families(runs: Sequence[Run]) -> list[tuple[str, list[str]]]:
     """
     The rows of the policy-std figure: each kind of policy whose std means one thing, with its algorithms (a
     variant goes with the algorithm it runs, ``zoo_algo``), in :data:`POLICY_FAMILIES` order, then any other
@@ -118,7 +117,7 @@ def policy_families(runs: Sequence[dict[str, Any]]) -> list[tuple[str, list[str]
     :param runs: the runs drawn (those with a policy std)
     :return: ``(label, algorithms)`` per row
     """
-    zoo_algo = {r["algo"]: r.get("zoo_algo", r["algo"]) for r in runs}
+    zoo_algo = {r.algo: r.zoo_algo for r in runs}
     rows = []
     for label, members in POLICY_FAMILIES:
         algos = algo_order([a for a, base in zoo_algo.items() if base in members])
@@ -132,10 +131,10 @@ def policy_families(runs: Sequence[dict[str, Any]]) -> list[tuple[str, list[str]
     return rows
 
 
-def algo_colors(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def algo_colors(runs: Sequence[Run]) -> dict[str, Any]:
     """One colour per algorithm, the same in every figure."""
     palette = matplotlib.colormaps["tab10"].colors
-    return {algo: palette[i % len(palette)] for i, algo in enumerate(algo_order([r["algo"] for r in runs]))}
+    return {algo: palette[i % len(palette)] for i, algo in enumerate(algo_order([r.algo for r in runs]))}
 
 
 def save_figure(fig: Any, path: Path) -> None:
@@ -158,7 +157,7 @@ def figures_folder(output_dir: Path) -> Path:
 
 
 def plot_over_training(
-    runs: Sequence[dict[str, Any]],
+    runs: Sequence[Run],
     column: str,
     ylabel: str,
     title: str,
@@ -172,11 +171,11 @@ def plot_over_training(
 
     :param rows: one row of panels per ``(label, algorithms)`` (default: one row, every algorithm)
     """
-    envs = sorted({r["env_id"] for r in runs})
+    envs = sorted({r.env_id for r in runs})
     colors = algo_colors(runs)
     curves = _curves(runs, column)
     counts = _seed_counts(runs)
-    rows = rows if rows else [("", algo_order([r["algo"] for r in runs]))]
+    rows = rows if rows else [("", algo_order([r.algo for r in runs]))]
     n_cols = max(1, len(envs))
     fig = Figure(figsize=(5 * n_cols, 3.8 * len(rows)))
     axes = fig.subplots(len(rows), n_cols, squeeze=False)
@@ -213,19 +212,19 @@ def plot_over_training(
 HEATMAP_STEPS = 50
 
 
-def plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
+def plot_heatmap(runs: Sequence[Run], env: str, path: Path) -> None:
     """
     Fig. 5 as the paper draws it: ``|a_t - a_(t-1)|`` over ``HEATMAP_STEPS`` consecutive steps (t = 1 .. 50 of the
     recorded evaluation episode of each algorithm's lowest seed, fewer if it ended sooner) by action dimension, one
     panel per algorithm, on one colour scale normalised within the environment (divided by the largest value of its
     panels, so 1 is the env's largest change).
     """
-    group = [r for r in runs if r["env_id"] == env and r["action_diffs"] is not None]
-    algos = algo_order([r["algo"] for r in group])
+    group = [r for r in runs if r.env_id == env and r.action_diffs is not None]
+    algos = algo_order([r.algo for r in group])
     panels = []
     for algo in algos:
-        run = min((r for r in group if r["algo"] == algo), key=lambda r: r["seed"])
-        diffs = run["action_diffs"].iloc[:HEATMAP_STEPS]
+        run = min((r for r in group if r.algo == algo), key=lambda r: r.seed)
+        diffs = run.action_diffs.iloc[:HEATMAP_STEPS]
         panels.append((algo, run, diffs[[c for c in diffs.columns if c.startswith("d_")]].to_numpy().T))
     scale = max((float(np.max(p)) for _, _, p in panels if p.size), default=1.0) or 1.0
     fig = Figure(figsize=(9, 1.2 + 1.4 * max(1, len(panels))))
@@ -242,7 +241,7 @@ def plot_heatmap(runs: Sequence[dict[str, Any]], env: str, path: Path) -> None:
         ax.set_yticks(range(data.shape[0]))
         smooth = float(data.mean()) if data.size else math.nan
         ax.set_title(
-            f"{algo}, seed {run['seed']}, step {int(run['action_diffs']['timesteps'].iloc[0])}: mean {smooth:.4f} over "
+            f"{algo}, seed {run.seed}, step {int(run.action_diffs['timesteps'].iloc[0])}: mean {smooth:.4f} over "
             f"{data.shape[1]} steps",
             fontsize=9,
         )

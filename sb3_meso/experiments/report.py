@@ -23,7 +23,8 @@ the per-task verdicts for their number (Holm); a results folder's ``plan.yml``
 Figures (PNG, under ``figures/``): learning curves with 95% t-interval bands (Fig. 4), heatmaps of
 ``|a_t - a_{t-1}|`` of one evaluation episode per algorithm (Fig. 5), policy std (Fig. 6, one row of panels per kind
 of policy) and ``Qmin`` (Fig. 7) over training, and the two aggregate figures. ``summary.csv`` holds the table's
-numbers unrounded.
+numbers unrounded, ``claims.csv`` the claims tables', and ``report.json`` both as JSON
+(:mod:`~sb3_meso.experiments.report_data`).
 
 Only verified runs are read (:class:`~sb3_meso.experiments.store.ResultsStore`), and a row pools the seeds of one
 configuration only: a cell whose runs record different settings (budget, hyperparameters, package versions) is
@@ -41,7 +42,6 @@ import warnings
 from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -50,6 +50,7 @@ from sb3_meso.experiments import aggregate
 from sb3_meso.experiments.claims import (
     CLAIMS,
     CLAIMS_COLUMNS,
+    CLAIMS_DATA_COLUMNS,
     ComparisonOf,
     claim_names,
     claims_frame,
@@ -69,7 +70,8 @@ from sb3_meso.experiments.figures import (
 )
 from sb3_meso.experiments.files import write_file
 from sb3_meso.experiments.plan import PLAN_FILE, AnalysisPlan, PlanError, read_plan
-from sb3_meso.experiments.runs import FINAL_WINDOW, did_not_train, final_return, load_runs, machines_text, stage_text
+from sb3_meso.experiments.report_data import REPORT_DATA_FILE, ReportData
+from sb3_meso.experiments.runs import FINAL_WINDOW, FailedRun, Run, final_return, load_runs, machines_text, stage_text
 from sb3_meso.experiments.statistics import IQM_MIN_SEEDS, MIN_SEEDS_FOR_CI
 from sb3_meso.experiments.tables import algo_order, markdown_table, summarize
 
@@ -88,11 +90,11 @@ class ReportError(ValueError):
     threshold names a task without runs (nothing is written)."""
 
 
-def _final_returns(runs: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[float]]:
+def _final_returns(runs: Sequence[Run]) -> dict[tuple[str, str], list[float]]:
     """Each ``(env, algo)`` cell's final returns (the mean over each run's final window), one per run."""
     finals: dict[tuple[str, str], list[float]] = defaultdict(list)
-    for run in sorted(runs, key=lambda r: r["seed"]):
-        finals[(run["env_id"], run["algo"])].append(final_return(run))
+    for run in sorted(runs, key=lambda r: r.seed):
+        finals[(run.env_id, run.algo)].append(final_return(run))
     return dict(finals)
 
 
@@ -103,7 +105,7 @@ def _other_pairs(algos: Sequence[str], pairs: Sequence[tuple[str, str]]) -> list
 
 
 def aggregate_lines(
-    runs: Sequence[dict[str, Any]],
+    runs: Sequence[Run],
     pairs: Sequence[tuple[str, str]],
     comparison: ComparisonOf,
     figures: Path,
@@ -120,8 +122,8 @@ def aggregate_lines(
     :param rel: its path relative to the report
     :return: the section's Markdown lines
     """
-    tasks = sorted({r["env_id"] for r in runs})
-    algos = algo_order([r["algo"] for r in runs])
+    tasks = sorted({r.env_id for r in runs})
+    algos = algo_order([r.algo for r in runs])
     finals = _final_returns(runs)
     scales = aggregate.task_scales(tasks)
     unscaled = [task for task in tasks if isinstance(scales[task], str)]
@@ -196,11 +198,7 @@ def aggregate_lines(
     curves = {}
     for algo in matrices:
         by_task = {
-            task: [
-                r["evaluations"].set_index("timesteps")["mean_return"]
-                for r in runs
-                if r["env_id"] == task and r["algo"] == algo
-            ]
+            task: [r.evaluations.set_index("timesteps")["mean_return"] for r in runs if r.env_id == task and r.algo == algo]
             for task in tasks
         }
         normalised_curves = aggregate.normalised_curves(by_task, tasks, scales)
@@ -220,7 +218,7 @@ def aggregate_lines(
     return lines
 
 
-def _plan_before_runs(results_dir: Path, runs: Sequence[dict[str, Any]]) -> tuple[AnalysisPlan | None, str]:
+def _plan_before_runs(results_dir: Path, runs: Sequence[Run | FailedRun]) -> tuple[AnalysisPlan | None, str]:
     """
     The results folder's analysis plan, if it was fixed before the first of ``runs`` started; else None and why.
 
@@ -233,10 +231,11 @@ def _plan_before_runs(results_dir: Path, runs: Sequence[dict[str, Any]]) -> tupl
     if unknown := [c for c in plan.claims if c not in known]:
         raise PlanError(f"{plan.path}: claim(s) {', '.join(unknown)} unknown; the report's: {', '.join(known)}")
     try:
-        starts = [datetime.datetime.fromisoformat(str(r["started_at"])) for r in runs]
+        # A run without one (None) gives "", which is no time
+        starts = [datetime.datetime.fromisoformat(r.started_at or "") for r in runs]
         if any(start.tzinfo is None for start in starts):
             raise ValueError("a start time without a time zone")
-    except (KeyError, ValueError):
+    except ValueError:
         # Without every run's start, nothing shows that the plan came first
         return None, f"{PLAN_FILE} cannot be checked against the runs: not every run.json records a valid started_at"
     started = min(starts, default=None)
@@ -255,8 +254,8 @@ def write_report(
     thresholds: Sequence[tuple[str, float]] = (),
 ) -> tuple[Path, list[tuple[Path, list[str]]]]:
     """
-    Write ``report.md``, ``summary.csv``, ``claims.csv`` (with a claims pair that has runs) and the figures, each as a
-    new file (a symbolic link in the place of one,
+    Write ``report.md``, ``summary.csv``, ``claims.csv`` (with a claims pair that has runs), ``report.json`` and the
+    figures, each as a new file (a symbolic link in the place of one,
     or of ``figures/``, is replaced, never written through).
 
     :param results_dir: the folder ``sb3-meso compare`` wrote
@@ -289,7 +288,7 @@ def write_report(
         claims = claims if claims is not None else plan.pairs
         thresholds = [*plan.thresholds, *(t for t in thresholds if t not in plan.thresholds)]
     claims = claims if claims is not None else (("meso", "sac"),)
-    if unknown := sorted({env for env, _ in thresholds} - {r["env_id"] for r in runs}):
+    if unknown := sorted({env for env, _ in thresholds} - {r.env_id for r in runs}):
         raise ReportError(f"--threshold names {', '.join(unknown)}, which has no usable runs in {results_dir}")
     stage = stage_text(runs)
     in_stage = f" ({stage})" if stage else ""
@@ -299,7 +298,7 @@ def write_report(
     table = summarize(runs)
     write_file(output_dir / SUMMARY_FILE, table.to_csv(index=False).encode())
     # A run that did not train is no result of training: the tables mark it, nothing else pools it
-    trained = [r for r in runs if not did_not_train(r)]
+    trained = [r for r in runs if not r.did_not_train]
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -310,7 +309,7 @@ def write_report(
             f"Fig. 4: learning curves (mean over seeds){in_stage}",
             figures / FIGURE_FILES["curves"],
         )
-        std_runs = [r for r in trained if r["evaluations"]["policy_std"].notna().any()]
+        std_runs = [r for r in trained if r.evaluations["policy_std"].notna().any()]
         families = policy_families(std_runs)
         plot_over_training(
             trained,
@@ -332,8 +331,8 @@ def write_report(
             plot_heatmap(trained, env, figures / heatmap_file(env))
 
     rel = os.path.relpath(figures, output_dir)
-    untrained = sorted(f"`{r['algo']}/{r['env_id']}/{r['seed']}`" for r in runs if did_not_train(r))
-    n_paused = sum(r.get("status") == "paused" for r in runs)
+    untrained = sorted(f"`{r.algo}/{r.env_id}/{r.seed}`" for r in runs if r.did_not_train)
+    n_paused = sum(r.paused for r in runs)
     lines = [
         "# sb3-meso comparison report",
         "",
@@ -372,7 +371,7 @@ def write_report(
         env_table = table[table["env"] == env]
         lines += [f"## {env}", "", markdown_table(env_table), ""]
         lines += [f"![{env}: consecutive action differences]({rel}/{heatmap_file(env)})", ""]
-    present = {r["algo"] for r in trained}
+    present = {r.algo for r in trained}
     pairs = [(a, b) for a, b in claims if a in present and b in present]
     # A requested pair without runs (a typo, or a grid not finished yet) is named, so its table is not silently absent
     without_runs = [
@@ -401,11 +400,13 @@ def write_report(
         missing = pd.DataFrame(
             [{"algo": a, "baseline": b, "verdict": "no claims table", "numbers": why} for a, b, why in without_runs]
         )
-        table = pd.concat([claims_data, missing], ignore_index=True).reindex(columns=list(CLAIMS_COLUMNS))
-        write_file(claims_file, table.to_csv(index=False).encode())
-    elif claims_file.is_file() or claims_file.is_symlink():
-        # No pair asked: an earlier report's claims must not stand beside this report
-        claims_file.unlink()
+        claims_table = pd.concat([claims_data, missing], ignore_index=True).reindex(columns=list(CLAIMS_DATA_COLUMNS))
+        write_file(claims_file, claims_table[list(CLAIMS_COLUMNS)].to_csv(index=False).encode())
+    else:
+        claims_table = claims_frame([])
+        if claims_file.is_file() or claims_file.is_symlink():
+            # No pair asked: an earlier report's claims must not stand beside this report
+            claims_file.unlink()
     lines += [
         "## Figures",
         "",
@@ -423,13 +424,19 @@ def write_report(
     if failed:
         lines += ["## Failed runs", ""]
         for run in failed:
-            log = os.path.relpath(run["path"] / "log.txt", output_dir)
-            lines.append(f"- `{run['algo']}/{run['env_id']}/{run['seed']}`: {run.get('error', '?')} (log: `{log}`)")
+            log = os.path.relpath(run.path / "log.txt", output_dir)
+            lines.append(f"- `{run.algo}/{run.env_id}/{run.seed}`: {run.error or '?'} (log: `{log}`)")
         lines.append("")
     if incomplete:
         lines += ["## Incomplete or damaged runs (left out of every table and figure)", ""]
         lines += [f"- `{os.path.relpath(path, output_dir)}`: {'; '.join(problems)}" for path, problems in incomplete]
         lines.append("")
+    data = ReportData(
+        summary=tuple(table.to_dict("records")),
+        claims=tuple(claims_table.to_dict("records")),
+        runs={"finished": len(runs) - n_paused, "paused": n_paused, "failed": len(failed), "left_out": len(incomplete)},
+    )
+    write_file(output_dir / REPORT_DATA_FILE, data.to_json())
     report = output_dir / REPORT_FILE
     write_file(report, "\n".join(lines).encode())
     return report, incomplete

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_meso.experiments.runs import FINAL_WINDOW, control_per_step, did_not_train, final_return, is_count, run_wall_time
+from sb3_meso.experiments.runs import FINAL_WINDOW, Run, control_per_step, final_return
 from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, iqm, nanmean, t_interval
 
 
@@ -22,27 +22,26 @@ def algo_order(algos: Sequence[str]) -> list[str]:
     return sorted(unique, key=lambda a: (a != "meso", a != "sac", a))
 
 
-def steps_text(runs: Sequence[dict[str, Any]], key: str) -> str:
+def steps_text(recorded: Sequence[tuple[int, int | None]]) -> str:
     """
-    What a cell's runs record under ``key`` (``trained_steps`` or ``gradient_steps``), for the table.
+    What a cell's runs record of a count (``trained_steps`` or ``gradient_steps``), for the table.
 
-    :param runs: the runs of one cell
-    :param key: the ``run.json`` key
+    :param recorded: ``(seed, count)`` per run of the cell, the count None where the run does not record it
     :return: the count (``low-high`` when the seeds differ), "not recorded" when no run records it, and the seeds
         that do not when only some do
     """
-    counts = [int(r[key]) for r in runs if is_count(r.get(key))]
-    missing = [str(r["seed"]) for r in runs if not is_count(r.get(key))]
+    counts = [count for _, count in recorded if count is not None]
+    missing = [str(seed) for seed, count in recorded if count is None]
     if not counts:
         return "not recorded"
     text = str(min(counts)) if min(counts) == max(counts) else f"{min(counts)}-{max(counts)}"
     return text + (f" (not recorded for seed{'s' * (len(missing) > 1)} {' '.join(missing)})" if missing else "")
 
 
-def summarize(runs: Sequence[dict[str, Any]]) -> pd.DataFrame:
+def summarize(runs: Sequence[Run]) -> pd.DataFrame:
     """
     The report's table: one row per (env, algo), and a row of its own for the runs of a cell that did not train
-    (:func:`did_not_train`).
+    (:attr:`~sb3_meso.experiments.runs.Run.did_not_train`).
 
     :param runs: finished runs from :func:`~sb3_meso.experiments.runs.load_runs`
     :return: columns ``env, algo, n_seeds, seeds, timesteps, schedule`` (the runs' budget, which their schedules
@@ -54,28 +53,28 @@ def summarize(runs: Sequence[dict[str, Any]]) -> pd.DataFrame:
         whatever the number of seeds; the Markdown table shows the range instead below ``MIN_SEEDS_FOR_CI`` seeds)
     """
     rows = []
-    for env in sorted({r["env_id"] for r in runs}):
-        env_runs = [r for r in runs if r["env_id"] == env]
-        for algo in algo_order([r["algo"] for r in env_runs]):
-            cell = sorted((r for r in env_runs if r["algo"] == algo), key=lambda r: r["seed"])
+    for env in sorted({r.env_id for r in runs}):
+        env_runs = [r for r in runs if r.env_id == env]
+        for algo in algo_order([r.algo for r in env_runs]):
+            cell = sorted((r for r in env_runs if r.algo == algo), key=lambda r: r.seed)
             for untrained in (False, True):
-                group = [r for r in cell if did_not_train(r) == untrained]
+                group = [r for r in cell if r.did_not_train == untrained]
                 if group:
                     rows.append({"env": env, "algo": algo, **_row_numbers(group), "did_not_train": untrained})
     return pd.DataFrame(rows)
 
 
-def _row_numbers(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def _row_numbers(group: Sequence[Run]) -> dict[str, Any]:
     """The numbers of one row of :func:`summarize`, over the runs ``group``."""
-    finals = [r["evaluations"].iloc[-1] for r in group]
+    finals = [r.evaluations.iloc[-1] for r in group]
     returns = [final_return(r) for r in group]
     ctrl = [float(f["ctrl_reward"]) for f in finals]
     low, high = t_interval(returns)
     return {
         "n_seeds": len(group),
-        "seeds": " ".join(str(r["seed"]) for r in group),
+        "seeds": " ".join(str(r.seed) for r in group),
         "timesteps": int(max(f["timesteps"] for f in finals)),
-        "schedule": int(max(r["n_timesteps"] for r in group)),
+        "schedule": int(max(r.n_timesteps for r in group)),
         "final_return_mean": float(np.mean(returns)),
         "ci_low": low,
         "ci_high": high,
@@ -85,11 +84,11 @@ def _row_numbers(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "ctrl_reward": nanmean(ctrl),
         "ctrl_reward_max": float(np.nanmax(ctrl)) if not np.all(np.isnan(ctrl)) else math.nan,
         "ctrl_per_step": nanmean([control_per_step(f) for f in finals]),
-        "wall_time_s": float(np.mean([run_wall_time(r) for r in group])),
+        "wall_time_s": float(np.mean([r.wall_time_s for r in group])),
         "final_return_min": float(np.min(returns)),
         "final_return_max": float(np.max(returns)),
-        "trained_steps": steps_text(group, "trained_steps"),
-        "gradient_steps": steps_text(group, "gradient_steps"),
+        "trained_steps": steps_text([(r.seed, r.trained_steps) for r in group]),
+        "gradient_steps": steps_text([(r.seed, r.gradient_steps) for r in group]),
     }
 
 
