@@ -43,31 +43,31 @@ def assert_ratios_match(runs: dict[str, list[float]], baseline: str) -> None:
         assert abs(ratio - ms / base_ms) <= tolerance, (name, ms, base_ms, ratio)
 
 
-def step_time_script(models: dict[str, object]) -> dict[str, object]:
-    """step_time.py's namespace, its ``prepare`` recording each variant's model in ``models``."""
-    script = runpy.run_path(str(BENCHMARKS / "step_time.py"))
-    prepare = script["prepare"]
+def recorded_update_paths(monkeypatch) -> dict[int, list[bool]]:
+    """Per MeSO model, in the order they first train: whether each of its ``train`` calls ran the compiled update."""
+    paths: dict[int, list[bool]] = {}
+    train = MeSO.train
 
-    def recording_prepare(name: str, *args, **kwargs):
-        models[name] = prepare(name, *args, **kwargs)
-        return models[name]
+    def recording_train(self, *args, **kwargs):
+        paths.setdefault(id(self), []).append(self.uses_compiled_update)
+        return train(self, *args, **kwargs)
 
-    script["prepare"] = recording_prepare
-    return script
+    monkeypatch.setattr(MeSO, "train", recording_train)
+    return paths
 
 
-def test_step_time_smoke(capsys):
-    models = {}
-    script = step_time_script(models)
-    script["main"](["--steps", "2", "--rounds", "1", "--warmup", "1", "--batch-sizes", "32"])
+def test_step_time_smoke(monkeypatch, capsys):
+    paths = recorded_update_paths(monkeypatch)
+    run_script("step_time.py", ["--steps", "2", "--rounds", "1", "--warmup", "1", "--batch-sizes", "32"], monkeypatch)
     out = capsys.readouterr().out
     runs = variant_lines(out)
-    assert list(runs) == list(models) == script["DEFAULT_VARIANTS"]
+    assert list(runs) == runpy.run_path(str(BENCHMARKS / "step_time.py"))["DEFAULT_VARIANTS"]
     assert runs["SB3 SAC"][1] == 1.0
     assert_ratios_match(runs, "SB3 SAC")
-    # Each variant timed the update it is named for: the compiled ones through torch.compile, the eager ones not
-    meso = {name: model.uses_compiled_update for name, model in models.items() if name.startswith("MeSO")}
-    assert meso == {name: "compiled" in name for name in meso} and any(meso.values())
+    # Each MeSO variant timed the update it is named for (the compiled ones through torch.compile), in every call:
+    # its first step, the warm-up step and the 2 timed ones
+    meso = [name for name in runs if name.startswith("MeSO")]
+    assert list(paths.values()) == [["compiled" in name] * 4 for name in meso] and any("compiled" in name for name in meso)
     assert "torch thread" in out
 
 
@@ -110,20 +110,13 @@ def test_step_time_clocks(monkeypatch, capsys, clock):
 
 
 def test_learn_time_smoke(monkeypatch, capsys):
-    compiled = []
-    train = MeSO.train
-
-    def recording_train(self, *args, **kwargs):
-        compiled.append(self.uses_compiled_update)
-        return train(self, *args, **kwargs)
-
-    monkeypatch.setattr(MeSO, "train", recording_train)
+    paths = recorded_update_paths(monkeypatch)
     argv = ["--env", "Pendulum-v1", "--timesteps", "120", "--learning-starts", "60"]
     run_script("learn_time.py", [*argv, "--algos", "SB3 SAC", "MeSO (SB3 layout, eager)"], monkeypatch)
     lines = [LEARN_TIME_LINE.match(line) for line in capsys.readouterr().out.splitlines() if "steps/s" in line]
     assert [line["name"] for line in lines] == ["SB3 SAC", "MeSO (SB3 layout, eager)"]
     # The eager variant trained once per step after learning_starts (120 - 60), every time without torch.compile
-    assert compiled == [False] * 60
+    assert list(paths.values()) == [[False] * 60]
     # Each ratio is its printed speed over SAC's, to the rounding of the figures (0.05 steps/s, 0.0005)
     sac_fps = float(lines[0]["fps"])
     for line in lines:

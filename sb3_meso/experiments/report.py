@@ -400,10 +400,10 @@ def write_report(
         missing = pd.DataFrame(
             [{"algo": a, "baseline": b, "verdict": "no claims table", "numbers": why} for a, b, why in without_runs]
         )
-        claims_table = pd.concat([claims_data, missing], ignore_index=True).reindex(columns=list(CLAIMS_DATA_COLUMNS))
-        write_file(claims_file, claims_table[list(CLAIMS_COLUMNS)].to_csv(index=False).encode())
+        claims_rows = pd.concat([claims_data, missing], ignore_index=True).reindex(columns=list(CLAIMS_DATA_COLUMNS))
+        write_file(claims_file, claims_rows[list(CLAIMS_COLUMNS)].to_csv(index=False).encode())
     else:
-        claims_table = claims_frame([])
+        claims_rows = claims_frame([])
         if claims_file.is_file() or claims_file.is_symlink():
             # No pair asked: an earlier report's claims must not stand beside this report
             claims_file.unlink()
@@ -433,7 +433,7 @@ def write_report(
         lines.append("")
     data = ReportData(
         summary=tuple(table.to_dict("records")),
-        claims=tuple(claims_table.to_dict("records")),
+        claims=tuple(claims_rows.to_dict("records")),
         runs={"finished": len(runs) - n_paused, "paused": n_paused, "failed": len(failed), "left_out": len(incomplete)},
     )
     write_file(output_dir / REPORT_DATA_FILE, data.to_json())
