@@ -89,6 +89,21 @@ def test_compiles_once_per_process(monkeypatch):
     assert compiled.uses_compiled_update
 
 
+def test_every_model_of_a_process_runs_compiled(monkeypatch):
+    # Dynamo caches compiled graphs per code object, 8 at most: every model's losses once shared one code object,
+    # and from the ninth model of a process on they ran eagerly while uses_compiled_update said compiled
+    monkeypatch.setenv("SB3_MESO_COMPILE_UPDATE", "1")
+    frames = torch._dynamo.utils.counters["frames"]
+    before = frames["total"], frames["ok"]
+    for seed in range(torch._dynamo.config.recompile_limit + 2):
+        model = MeSO("MlpPolicy", "Pendulum-v1", learning_starts=8, batch_size=8, policy_kwargs=dict(net_arch=[8]), seed=seed)
+        model.learn(9)
+        assert model.uses_compiled_update
+    compiled_frames = frames["ok"] - before[1]
+    # Each model compiled both of its losses, and dynamo gave none up
+    assert (frames["total"] - before[0], compiled_frames) == (2 * (seed + 1), 2 * (seed + 1))
+
+
 def failing_compile(loss, device):
     """A compiler that fails at the first call, as torch.compile does without a working C++ compiler."""
 

@@ -9,6 +9,7 @@ settings below. The compiler's modules are imported only when a loss is compiled
 
 import contextlib
 import os
+import types
 import warnings
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -52,6 +53,7 @@ def compile_loss(loss: Callable[..., Any], device: th.device) -> Callable[..., A
     else that runs in the process (SB3's rollouts check their distributions' arguments as before).
     """
     validate_args = th.distributions.Distribution._validate_args
+    loss = _own_code(loss)
     try:
         if device.type == "cuda":
             return th.compile(loss, dynamic=False, mode="reduce-overhead")
@@ -60,6 +62,24 @@ def compile_loss(loss: Callable[..., Any], device: th.device) -> Callable[..., A
         return th.compile(loss, dynamic=False, options={"custom_partitioner_fn": SaveForwardValues()})
     finally:
         th.distributions.Distribution.set_default_validate_args(validate_args)
+
+
+def _own_code(loss: Callable[..., Any]) -> Callable[..., Any]:
+    """
+    The bound method ``loss`` on a copy of its function's code object, the same code.
+
+    Dynamo keeps one cache of compiled graphs per code object, with a limit of 8 (``recompile_limit``), and every
+    MeSO model's loss method shares one code object: each model's ``torch.compile`` (a backend of its own) took one
+    entry, so the ninth model of a process ran its losses eagerly although compiled was asked for. A copy per model
+    gives each model its own cache.
+    """
+    function = loss.__func__  # type: ignore[attr-defined]
+    copy = types.FunctionType(
+        function.__code__.replace(), function.__globals__, function.__name__, function.__defaults__, function.__closure__
+    )
+    copy.__kwdefaults__ = function.__kwdefaults__
+    copy.__qualname__ = function.__qualname__
+    return types.MethodType(copy, loss.__self__)  # type: ignore[attr-defined]
 
 
 def check_bf16_matmul(device: th.device) -> None:
