@@ -7,7 +7,7 @@ between the lines ``<!-- at-a-glance:start -->`` and ``<!-- at-a-glance:end -->`
 
 It reads each grid's committed ``report.json`` (the report's numbers as data, which ``sb3-meso report`` writes:
 the claims rows across tasks, computed with rliable, the pairs without runs, and the summary table's steps) through
-:func:`sb3_meso.experiments.report_data.read_report_data`, so it needs no training and no install: the standard
+:func:`sb3_meso.experiments.report.data.read_report_data`, so it needs no training and no install: the standard
 library only.
 """
 
@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # Run as a script from anywhere, without an install: the package's reader of report.json needs the standard library only
 sys.path.insert(0, str(ROOT))
 
-from sb3_meso.experiments.report_data import ReportData, across_tasks, read_report_data, task_steps  # noqa: E402
+from sb3_meso.experiments.report.data import ReportData, across_tasks, read_report_data, task_steps  # noqa: E402
 
 README = ROOT / "README.md"
 RESULTS = Path("benchmarks") / "results"

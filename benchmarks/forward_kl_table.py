@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_meso.experiments.runs import Run, load_runs
-from sb3_meso.experiments.statistics import t_interval
+from sb3_meso.experiments.report.runs import Run, load_runs
+from sb3_meso.experiments.report.stats import t_interval
 
 ENT_COEF_LINE = re.compile(r"^\|\s+ent_coef\s+\|\s+(\S+)\s+\|")
 

@@ -18,8 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sb3_meso.experiments.claims import CLAIMS, claim_rows, comparisons
-from sb3_meso.experiments.runs import load_runs
+from sb3_meso.experiments.report.claims import CLAIMS, claim_rows, comparisons
+from sb3_meso.experiments.report.runs import load_runs
 
 
 def claim_verdicts(

@@ -15,7 +15,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATION_FIELDS, EVALUATIONS_FILE
 from sb3_meso.experiments import compare
 from sb3_meso.experiments.backends import GridSummary
-from sb3_meso.experiments.runs import Run
+from sb3_meso.experiments.report.runs import Run
 from sb3_meso.experiments.spec import RunSpec
 from sb3_meso.experiments.store import RUN_FILE
 
@@ -216,7 +216,7 @@ def no_runs(monkeypatch):
 
 def hand_made_run(evaluations: pd.DataFrame, **fields) -> Run:
     """
-    A :class:`~sb3_meso.experiments.runs.Run` built by hand around ``evaluations``: read at its last evaluation, of
+    A :class:`~sb3_meso.experiments.report.runs.Run` built by hand around ``evaluations``: read at its last evaluation, of
     ``meso`` on ``T`` seed 0 unless ``fields`` say otherwise.
     """
     last = int(evaluations["timesteps"].iloc[-1])

@@ -14,14 +14,15 @@ import pandas as pd
 import pytest
 from conftest import hand_made_run, write_run_folder
 
-from sb3_meso.experiments import aggregate, report
-from sb3_meso.experiments import figures as figures_module
-from sb3_meso.experiments.claims import CLAIMS, claim_rows, comparisons
-from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR, band_note, policy_families
+from sb3_meso.experiments import report
 from sb3_meso.experiments.reference_scores import ReferenceScore
-from sb3_meso.experiments.report_data import REPORT_DATA_FILE, ReportDataError, across_tasks, read_report_data
-from sb3_meso.experiments.runs import load_runs
-from sb3_meso.experiments.tables import steps_text
+from sb3_meso.experiments.report import aggregate
+from sb3_meso.experiments.report import figures as figures_module
+from sb3_meso.experiments.report.claims import CLAIMS, claim_rows, comparisons
+from sb3_meso.experiments.report.data import REPORT_DATA_FILE, ReportDataError, across_tasks, read_report_data
+from sb3_meso.experiments.report.figures import FIGURE_FILES, FIGURES_DIR, band_note, policy_families
+from sb3_meso.experiments.report.runs import load_runs
+from sb3_meso.experiments.report.summary import steps_text
 
 RETURN_CLAIM = CLAIMS[0].text
 

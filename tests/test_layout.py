@@ -153,7 +153,10 @@ def forbidden_arrows(imports: dict[str, set[str]]) -> list[str]:
 def test_report_and_store_reach_no_callbacks_and_grid_no_runner():
     assert forbidden_arrows(IMPORTS) == []
     # The check sees an arrow two steps away
-    through_runs = {**IMPORTS, "sb3_meso.experiments.runs": IMPORTS["sb3_meso.experiments.runs"] | {"sb3_meso.callbacks"}}
+    through_runs = {
+        **IMPORTS,
+        "sb3_meso.experiments.report.runs": IMPORTS["sb3_meso.experiments.report.runs"] | {"sb3_meso.callbacks"},
+    }
     assert forbidden_arrows(through_runs) == ["sb3_meso.experiments.report reaches sb3_meso.callbacks"]
 
 
@@ -235,28 +238,32 @@ NOT_TRAINING_CODE = {
     "cli.py",
     "enjoy.py",
     "evaluation_files.py",
-    "files.py",
-    "version.py",
     "experiments/__init__.py",
-    "experiments/aggregate.py",
     "experiments/arguments.py",
     "experiments/backends.py",
     "experiments/budgets.py",
-    "experiments/claims.py",
     "experiments/compare.py",
     "experiments/cost.py",
     "experiments/evaluation.py",
-    "experiments/figures.py",
     "experiments/grid.py",
-    "experiments/plan.py",
     "experiments/reference_scores.py",
-    "experiments/report.py",
-    "experiments/report_data.py",
-    "experiments/runs.py",
-    "experiments/statistics.py",
+    "experiments/report/__init__.py",
+    "experiments/report/__main__.py",
+    "experiments/report/aggregate.py",
+    "experiments/report/build.py",
+    "experiments/report/claims.py",
+    "experiments/report/cli.py",
+    "experiments/report/data.py",
+    "experiments/report/figures.py",
+    "experiments/report/markdown.py",
+    "experiments/report/plan.py",
+    "experiments/report/runs.py",
+    "experiments/report/stats.py",
+    "experiments/report/summary.py",
     "experiments/store.py",
-    "experiments/tables.py",
     "experiments/training_checks.py",
+    "files.py",
+    "version.py",
 }
 PACKAGE_FILES = sorted(path.relative_to(PACKAGE_DIR).as_posix() for path in PACKAGE_DIR.rglob("*.py"))
 
@@ -300,7 +307,7 @@ def test_one_atomic_writer_of_the_standard_library_serves_the_report_the_store_a
         "sb3_meso.checkpoint",
         "sb3_meso.experiments.store",
         "sb3_meso.experiments.report",
-        "sb3_meso.experiments.figures",
+        "sb3_meso.experiments.report.figures",
         "sb3_meso.experiments.runner",
     } <= writers
     # Importable from checkpoint.py without the experiments' libraries (nor any other but the standard library's)

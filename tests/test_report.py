@@ -11,12 +11,12 @@ from conftest import ALGOS, ENV, SEEDS, tiny_grid, write_run_folder
 from scipy import stats
 
 from sb3_meso.callbacks import EVALUATIONS_FILE
-from sb3_meso.experiments import figures as figures_module
 from sb3_meso.experiments import report
-from sb3_meso.experiments.claims import CLAIMS, claim_verdict
-from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR, heatmap_file, plot_over_training
-from sb3_meso.experiments.runs import load_runs
-from sb3_meso.experiments.statistics import iqm, t_interval
+from sb3_meso.experiments.report import figures as figures_module
+from sb3_meso.experiments.report.claims import CLAIMS, claim_verdict
+from sb3_meso.experiments.report.figures import FIGURE_FILES, FIGURES_DIR, heatmap_file, plot_over_training
+from sb3_meso.experiments.report.runs import load_runs
+from sb3_meso.experiments.report.stats import iqm, t_interval
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

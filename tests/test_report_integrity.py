@@ -19,7 +19,7 @@ from conftest import ENV, tiny_grid
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 from sb3_meso.experiments import report
-from sb3_meso.experiments.figures import FIGURE_FILES, FIGURES_DIR
+from sb3_meso.experiments.report.figures import FIGURE_FILES, FIGURES_DIR
 from sb3_meso.experiments.store import RUN_FILE, ResultsStore
 
 MESO = Path(ENV) / "meso"

@@ -10,9 +10,9 @@ import pytest
 from conftest import hand_made_run, write_run_folder
 
 from sb3_meso.experiments import report
-from sb3_meso.experiments.claims import CLAIMS, seed_measures, steps_to_threshold
-from sb3_meso.experiments.report_data import read_report_data
-from sb3_meso.experiments.runs import load_runs, stage_text
+from sb3_meso.experiments.report.claims import CLAIMS, seed_measures, steps_to_threshold
+from sb3_meso.experiments.report.data import read_report_data
+from sb3_meso.experiments.report.runs import load_runs, stage_text
 from sb3_meso.experiments.store import RUN_FILE
 
 ENV = "Hopper-v5"

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sb3_meso.experiments.aggregate import holm_rejections
 from sb3_meso.experiments.reference_scores import REFERENCE_SCORES, random_policy_return
-from sb3_meso.experiments.statistics import (
+from sb3_meso.experiments.report.aggregate import holm_rejections
+from sb3_meso.experiments.report.stats import (
     TEST_ALPHA,
     cell_tests,
     cell_verdict,

@@ -18,10 +18,8 @@ Running it:
 
 Reporting it:
 
-- :mod:`sb3_meso.experiments.runs`: the runs a report reads, pooled, each at its stage;
-- :mod:`sb3_meso.experiments.statistics`, :mod:`~sb3_meso.experiments.tables`, :mod:`~sb3_meso.experiments.claims`:
-  per task; :mod:`sb3_meso.experiments.aggregate`: across tasks (rliable's aggregates, Holm);
-- :mod:`sb3_meso.experiments.figures`: the figures (written, as every file, by :mod:`sb3_meso.files`);
-- :mod:`sb3_meso.experiments.report`: ``sb3-meso report``, which puts them together;
-- :mod:`sb3_meso.experiments.report_data`: a report's numbers as data (``report.json``), read without pandas.
+- :mod:`sb3_meso.experiments.report`: ``sb3-meso report``, a package of one job a module (the runs a report reads,
+  per-task statistics, the aggregates across tasks, the claims, the tables, the figures, the Markdown, the report's
+  data, the command line);
+- :mod:`sb3_meso.experiments.reference_scores`: each task's published reference score and random policy's return.
 """

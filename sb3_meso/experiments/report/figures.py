@@ -21,10 +21,10 @@ import pandas as pd
 from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 
-from sb3_meso.experiments import aggregate
-from sb3_meso.experiments.runs import Run
-from sb3_meso.experiments.statistics import MIN_SEEDS_FOR_CI, t_interval
-from sb3_meso.experiments.tables import algo_order
+from sb3_meso.experiments.report import aggregate
+from sb3_meso.experiments.report.runs import Run
+from sb3_meso.experiments.report.stats import MIN_SEEDS_FOR_CI, t_interval
+from sb3_meso.experiments.report.summary import algo_order
 from sb3_meso.files import write_file
 
 FIGURES_DIR = "figures"

@@ -6,7 +6,7 @@ The report's statistics over seeds, as pure functions of the per-seed values:
   t-interval of the mean difference, the exact two-sided permutation test of the difference of the means, the paired
   t-test where both sides ran the same seeds, and the difference the cell could have detected at 80% power;
 - the verdict rule of one cell (:func:`cell_verdict`) and its Holm-corrected form
-  (:func:`~sb3_meso.experiments.aggregate.holm_rejections` on the Welch p-values of a family);
+  (:func:`~sb3_meso.experiments.report.aggregate.holm_rejections` on the Welch p-values of a family);
 - the interquartile mean.
 
 Every test function takes arrays whose last axis holds the seeds, so the null simulation of the test suite runs the

@@ -1,7 +1,7 @@
 """
 The paper's claims, judged per task and across tasks: each claim's measure per run, the tests and verdict of one
-cell, the claims tables, and Holm's correction over the cells an analysis plan names (or, without a plan, over every
-cell, all of them exploratory).
+cell, the claims tables as rows, and Holm's correction over the cells an analysis plan names (or, without a plan,
+over every cell, all of them exploratory). The tables' Markdown is :mod:`~sb3_meso.experiments.report.markdown`'s.
 """
 
 from __future__ import annotations
@@ -15,17 +15,17 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from sb3_meso.experiments import aggregate
-from sb3_meso.experiments.plan import AnalysisPlan
-from sb3_meso.experiments.runs import FINAL_WINDOW, Run, control_per_step, final_return, stage_text
-from sb3_meso.experiments.statistics import (
+from sb3_meso.experiments.report import aggregate
+from sb3_meso.experiments.report.plan import AnalysisPlan
+from sb3_meso.experiments.report.runs import FINAL_WINDOW, Run, control_per_step, final_return, stage_text
+from sb3_meso.experiments.report.stats import (
     MIN_SEEDS_FOR_CI,
     TEST_ALPHA,
     CellTests,
     cell_tests,
     cell_verdict,
 )
-from sb3_meso.experiments.tables import spread_text
+from sb3_meso.experiments.report.summary import spread_text
 
 # Q spikiness leaves out the evaluations at or before learning_starts and this many after it: the jump from the
 # untrained critic to the first fitted one is warm-up, not the instability Fig. 7 shows
@@ -151,7 +151,7 @@ class ClaimRow:
     :param tests: a judged per-task cell's tests (None for a cell without a verdict and for aggregates)
     :param planned: whether the analysis plan names the cell (False: exploratory)
     :param in_family: whether Holm's correction covers it (the planned cells; without a plan, every judged cell)
-    :param holm: the Holm-corrected verdict, filled in once the whole family is known
+    :param holm: the Holm-corrected verdict, filled in once the whole family is known (``-`` outside it)
     :param estimate: a row across tasks' probability of improvement (None for the per-task rows, and when it cannot
         be computed)
     """
@@ -171,7 +171,7 @@ def claim_verdict(
     values_a: Sequence[float], values_b: Sequence[float], higher: bool, paired: bool = False
 ) -> tuple[str, str, CellTests | None]:
     """
-    The verdict of one cell (:func:`~sb3_meso.experiments.statistics.cell_verdict`: Welch's test and the exact
+    The verdict of one cell (:func:`~sb3_meso.experiments.report.stats.cell_verdict`: Welch's test and the exact
     permutation test both at p < 0.05 in the claimed direction); ``too few seeds for a verdict`` below
     ``MIN_SEEDS_FOR_CI`` seeds on either side (the numbers then show each side's range), ``n/a`` when a measure is
     missing.
@@ -205,7 +205,8 @@ def claim_rows(
     The claims of ``algo`` against ``baseline``: one row per task and claim, and one per claim across tasks.
 
     :param runs: the finished (or paused) runs that trained, at their stage
-    :param comparison: ``comparison(algo, baseline, claim)``: the claim's :class:`~sb3_meso.experiments.aggregate.Comparison`
+    :param comparison: ``comparison(algo, baseline, claim)``: the claim's
+        :class:`~sb3_meso.experiments.report.aggregate.Comparison`
         across every task of ``runs``
     :param thresholds: ``(env, return)`` pairs: on that task, also the claim that ``algo`` reaches the return in
         fewer steps (:func:`steps_to_threshold`; per task only)
@@ -257,51 +258,10 @@ def claim_rows(
     return rows, totals
 
 
-def p_value_text(p_value: float) -> str:
-    """A p-value for the table."""
-    if math.isnan(p_value):
-        return "-"
-    return "< 0.0001" if p_value < 1e-4 else f"{p_value:.2g}"
-
-
-def tests_text(tests: CellTests | None) -> tuple[str, str]:
-    """A judged cell's difference column (its 95% Welch t-interval and detectable difference) and p column."""
-    if tests is None:
-        return "-", "-"
-    difference = f"{tests.difference:.4g} [{tests.low:.4g}, {tests.high:.4g}]; detectable: {tests.detectable:.3g}"
-    exact = "exact" if tests.permutation_exact else "random splits"
-    p_values = f"{p_value_text(tests.welch_p)} / {p_value_text(tests.permutation_p)} ({exact})"
-    if not math.isnan(tests.paired_p):
-        p_values += f"; paired t: {p_value_text(tests.paired_p)}"
-    return difference, p_values
-
-
-def claims_table(rows: Sequence[ClaimRow], totals: Sequence[ClaimRow], algo: str, baseline: str) -> list[str]:
-    """The claims section's Markdown lines for ``algo`` against ``baseline``: per task and claim, then across tasks."""
-    lines = [
-        f"### {algo} vs {baseline}",
-        "",
-        f"| task | claim | plan | verdict | Holm-corrected verdict | mean [95% t-interval] (range below {MIN_SEEDS_FOR_CI} "
-        f"seeds), {algo} vs {baseline}; across tasks: probability of improvement [95% CI] | difference [95% Welch "
-        "t-interval]; detectable at 80% power | p: Welch / permutation |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    for row in rows:
-        difference, p_values = tests_text(row.tests)
-        label = "planned" if row.planned else "exploratory"
-        lines.append(
-            f"| {row.task} | {row.claim.text} | {label} | **{row.verdict}** | {row.holm} | {row.numbers} | {difference} "
-            f"| {p_values} |"
-        )
-    for row in totals:
-        lines.append(f"| {row.task} | {row.claim.text} | outside the family | **{row.verdict}** | - | {row.numbers} | - | - |")
-    return [*lines, ""]
-
-
 def comparisons(runs: Sequence[Run], family_size: int = 1) -> ComparisonOf:
     """
     ``comparison(algo, baseline, claim)``: the claim's probability of improvement across every task of ``runs``
-    (:func:`~sb3_meso.experiments.aggregate.compare`), each computed once (the claims table and the table of pairs
+    (:func:`~sb3_meso.experiments.report.aggregate.compare`), each computed once (the claims table and the table of pairs
     share the return's).
 
     :param family_size: how many rows across tasks the report judges, for their Bonferroni correction
@@ -325,82 +285,59 @@ def comparisons(runs: Sequence[Run], family_size: int = 1) -> ComparisonOf:
     return comparison
 
 
-def plan_text(plan: AnalysisPlan | None, plan_problem: str) -> str:
-    """The claims section's sentence on the analysis plan the verdicts follow."""
-    if plan is None:
-        return (
-            f"**No analysis plan** ({plan_problem}): every verdict below is **exploratory**, and Holm's correction "
-            "covers every judged cell."
-        )
-    pairs = ", ".join(f"{a} vs {b}" for a, b in plan.pairs)
-    return (
-        f"**Analysis plan**: `{plan.path.name}`, fixed at {plan.fixed_at.isoformat()}, before the first run started. "
-        f"It names the pairs {pairs} and the claims {', '.join(plan.claims)}; those cells are **planned** and form "
-        "Holm's family. Every other row is **exploratory**: shown with its verdict, outside the family."
-    )
+@dataclass(frozen=True)
+class ClaimsTable:
+    """
+    The claims of one pair: ``algo`` against ``baseline``, per task and claim (``rows``) and across tasks (``totals``).
+    """
+
+    algo: str
+    baseline: str
+    rows: list[ClaimRow]
+    totals: list[ClaimRow]
 
 
-def claims_lines(
+@dataclass(frozen=True)
+class JudgedClaims:
+    """
+    Every claims table of a report, with Holm's correction over its family applied.
+
+    :param tables: one per pair with runs
+    :param family_size: how many judged cells Holm's correction covers
+    """
+
+    tables: list[ClaimsTable]
+    family_size: int
+
+    def frame(self) -> pd.DataFrame:
+        """Every row of every table as data (:func:`claims_frame`)."""
+        return claims_frame([(t.algo, t.baseline, row) for t in self.tables for row in [*t.rows, *t.totals]])
+
+
+def judge_claims(
     runs: Sequence[Run],
     pairs: Sequence[tuple[str, str]],
     comparison: ComparisonOf,
     thresholds: Sequence[tuple[str, float]] = (),
     plan: AnalysisPlan | None = None,
-    plan_problem: str = "no plan.yml in the results folder",
-) -> tuple[list[str], pd.DataFrame]:
+) -> JudgedClaims:
     """
-    The claims section: its rules, the analysis plan, the number of cells in Holm's family, and one table per pair.
+    The claims tables of ``pairs``, each cell judged, and Holm's correction over the family (the planned cells; without
+    a plan, every judged cell).
 
     :param runs: the finished runs that trained
     :param pairs: ``(algo, baseline)`` pairs with runs
     :param comparison: as :func:`comparisons` returns it, for ``runs``
     :param thresholds: ``(env, return)`` pairs of the steps-to-threshold claims (see :func:`claim_rows`)
     :param plan: the analysis plan, if the results folder has one fixed before its runs
-    :param plan_problem: without a plan, why (no file, or a file fixed after the runs started)
-    :return: the Markdown lines (without the lines for pairs that have no runs), and the table's rows as data
-        (:func:`claims_frame`)
     """
-    tables = [(algo, baseline, *claim_rows(runs, algo, baseline, comparison, thresholds, plan)) for algo, baseline in pairs]
-    family = [(row, row.tests) for _, _, rows, _ in tables for row in rows if row.in_family and row.tests is not None]
+    tables = [ClaimsTable(a, b, *claim_rows(runs, a, b, comparison, thresholds, plan)) for a, b in pairs]
+    family = [(row, row.tests) for table in tables for row in table.rows if row.in_family and row.tests is not None]
     rejections = aggregate.holm_rejections([tests.welch_p for _, tests in family], TEST_ALPHA)
     for (row, _), rejected in zip(family, rejections, strict=True):
         # A cell whose permutation test does not separate stays inconclusive whatever its Welch p
-        row.holm = f"**{row.verdict}**" if rejected else "**inconclusive**"
-    lines = [
-        "## The paper's claims",
-        "",
-        "Each claim per task, on the per-seed values: Welch's two-sided t-test and the two-sided permutation test of "
-        "the difference of the means (exact: every split of the pooled seeds). **holds** when both give p < "
-        f"{TEST_ALPHA} and the mean difference is in the claimed direction, **contradicted** when both do the other "
-        f"way, **inconclusive** otherwise; below {MIN_SEEDS_FOR_CI} seeds per side the numbers (a range) are shown "
-        "with no verdict. Where both sides ran the same seeds (and so the same evaluation seeds), the paired t-test's "
-        "p is shown too; it is not part of the verdict. Return: the mean over the evaluations of the last "
-        f"{FINAL_WINDOW:.0%} of the steps read (the last evaluation alone beside it); the other measures at the last "
-        "evaluation, Q spikiness over the evaluations after the warm-up. Runs that did not train (0 gradient steps) "
-        "are left out. Steps to a return threshold: the first evaluation at or above it; a run that did not reach it "
-        "counts at the evaluation after its last, so it ranks after every run that did. At 5 seeds a side the exact "
-        "permutation test cannot go below p = 2/252 = 0.0079.",
-        "",
-        plan_text(plan, plan_problem),
-        "",
-        f"**{len(family)} cells are in Holm's family.** The Holm-corrected verdict keeps a separation only if the "
-        f"cell's Welch p survives Holm's step-down over all {len(family)} at a family-wise {TEST_ALPHA:.0%}. "
-        "Beside each judged cell: the mean difference with its 95% Welch t-interval, and the difference Welch's test "
-        "would detect with 80% power at the observed spread (an inconclusive cell could not have seen a smaller one). "
-        "Measured error rates and coverage of these rules at 5 seeds: `docs/statistics.md`.",
-        "",
-        "Across tasks, one row per claim measured on every task: the probability of improvement in the claimed "
-        "direction with its 95% stratified-bootstrap CI (see *Across tasks*). Its verdict comes from the CI at the "
-        "Bonferroni level over every row across tasks of the report (the rows named in it): **holds** when that CI "
-        "lies above 0.5, **contradicted** when it lies below, **inconclusive** when it contains or touches 0.5, or "
-        f"when the verdict is not the same under each of the bootstrap seeds {aggregate.VERDICT_SEEDS[0]}-"
-        f"{aggregate.VERDICT_SEEDS[-1]}; no verdict below {aggregate.AGGREGATE_MIN_SEEDS} seeds per task on a side or "
-        "when a side misses a task. These rows are outside Holm's family.",
-        "",
-    ]
-    for algo, baseline, rows, totals in tables:
-        lines += claims_table(rows, totals, algo, baseline)
-    return lines, claims_frame([(algo, baseline, row) for algo, baseline, rows, totals in tables for row in [*rows, *totals]])
+        row.holm = row.verdict if rejected else "inconclusive"
+    return JudgedClaims(tables, len(family))
 
 
 # The columns of claims.csv, in order
@@ -453,7 +390,7 @@ def claims_frame(rows: Sequence[tuple[str, str, ClaimRow]]) -> pd.DataFrame:
             "claim": row.claim.text,
             "plan": plan,
             "verdict": row.verdict,
-            "holm": row.holm.strip("*"),
+            "holm": row.holm,
             "numbers": row.numbers,
         }
         tests = dataclasses.asdict(row.tests) if row.tests is not None else {}

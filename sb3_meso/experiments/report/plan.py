@@ -23,7 +23,7 @@ from pathlib import Path
 
 import yaml
 
-from sb3_meso.experiments.statistics import TEST_ALPHA
+from sb3_meso.experiments.report.stats import TEST_ALPHA
 
 PLAN_FILE = "plan.yml"
 
