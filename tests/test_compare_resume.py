@@ -14,6 +14,7 @@ from compare_faults import KILL_ENV_VAR
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
 from sb3_meso.checkpoint import STATE_FILE, checkpoint_dirs
 from sb3_meso.experiments import compare
+from sb3_meso.experiments.report.runs import wall_time
 from sb3_meso.experiments.store import CHECKPOINTS_DIR, LOG_FILE, RUN_FILE, ResultsStore
 
 RUN = "Pendulum-v1/meso/seed_0"
@@ -48,6 +49,11 @@ def test_a_killed_run_resumes_from_its_checkpoint_to_the_same_results(tmp_path, 
     info = json.loads((results / RUN / RUN_FILE).read_text())
     assert info["status"] == "ok" and [entry["from_step"] for entry in info["resumed"]] == [200]
     assert info["resumed"][0]["steps_run_again"] == 0 and info["resumed"][0]["exact"]
+    # Both attempts count in its wall time: the killed one to the last step it recorded reaching (every 100 steps)
+    killed, resumed = info["stages"]
+    assert (killed["from_step"], killed["reached"], killed["stopped"]) == (0, 200, True) and killed["wall_time_s"] > 0
+    assert (resumed["from_step"], resumed["reached"]) == (200, 400) and "stopped" not in resumed
+    assert wall_time(info) == killed["wall_time_s"] + resumed["wall_time_s"] > info["wall_time_s"]
     pd.testing.assert_frame_equal(evaluations(results / RUN), evaluations(full))
     assert (results / RUN / ACTION_DIFFS_FILE).read_bytes() == (full / ACTION_DIFFS_FILE).read_bytes()
     # A finished run holds no checkpoints, and counts as the same configuration as the uninterrupted one

@@ -15,7 +15,8 @@ from sb3_meso.experiments import report
 from sb3_meso.experiments.report import figures as figures_module
 from sb3_meso.experiments.report.claims import CLAIMS, claim_verdict
 from sb3_meso.experiments.report.figures import FIGURE_FILES, FIGURES_DIR, heatmap_file, plot_over_training
-from sb3_meso.experiments.report.runs import load_runs
+from sb3_meso.experiments.report.markdown import wall_time_text
+from sb3_meso.experiments.report.runs import load_runs, resumed_wall_time, wall_time
 from sb3_meso.experiments.report.stats import iqm, t_interval
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -219,7 +220,15 @@ def test_claims_table_verdicts(tmp_path, monkeypatch):
     # 12/252 = 0.048 (sac's seed 0 ties meso's values): both just below 0.05
     assert verdicts["control cost lower (Table II: episode sum of `reward_ctrl` closer to 0)"] == "**holds**"
     ppo = markdown.split("### meso vs ppo")[1].split("##")[0]
-    assert "too few seeds for a verdict" in ppo and "(5 vs 2 seeds)" in ppo
+    assert "too few seeds for a verdict" in ppo and "(5 vs 2 seeds); a verdict needs 5 seeds a side" in ppo
+    # Evaluations at steps 0, 100 and 200, learning_starts 0: the two after it are the warm-up, none is left
+    q_row = next(row for row in section.splitlines() if "Q estimates less spiky" in row)
+    assert "| **n/a** |" in q_row
+    for algo in ("meso", "sac"):
+        assert (
+            f"not measured for {algo}: Q spikiness needs 3 evaluations with a Qmin after the warm-up (after "
+            "learning_starts, less the first 2), and these runs have 0; more frequent evaluations measure it"
+        ) in q_row
     # ppo's 2 seeds show their range, not a CI: final returns 20 and 21
     assert "vs 20.5 range [20, 21] (5 vs 2 seeds)" in ppo
     assert "### meso vs td3" not in markdown, "a pair without runs has no table"
@@ -246,3 +255,40 @@ def test_a_run_with_an_infinite_or_missing_return_is_listed_as_damaged(tmp_path,
     damaged = markdown.split("## Incomplete or damaged runs", 1)[1]
     assert "seed_1" in damaged and ("mean_return infinite" in damaged or "mean_return missing (NaN)" in damaged)
     assert "1 finished run(s)" in markdown
+
+
+def test_wall_time_is_every_attempt_s_and_the_resumed_part_is_shown(tmp_path):
+    """A run stopped at step 250 and resumed from its checkpoint at 200: three attempts, two of them resumed."""
+    stages = [
+        {"from_step": 0, "reached": 250, "wall_time_s": 30.0, "stopped": True},
+        {"from_step": 200, "reached": 400, "wall_time_s": 20.0},
+        {"from_step": 400, "reached": 600, "wall_time_s": 15.0},
+    ]
+    info = {"wall_time_s": 15.0, "stages": stages, "resumed": [{"from_step": 200}, {"from_step": 400}]}
+    assert wall_time(info) == 65.0 and resumed_wall_time(info) == 35.0
+    # A run that records a resume but no stages: its wall time is its last attempt's, and says so
+    assert wall_time({"wall_time_s": 15.0, "resumed": [{}]}) == 15.0
+    assert math.isnan(resumed_wall_time({"wall_time_s": 15.0, "resumed": [{}]}))
+    assert resumed_wall_time({"wall_time_s": 15.0}) == 0.0
+    assert [wall_time_text(65.0, 35.0), wall_time_text(15.0, math.nan), wall_time_text(9.0, 0.0)] == [
+        "65 (35 resumed)",
+        "15 (last attempts only)",
+        "9",
+    ]
+    # In the report's table: the mean over seeds of both
+    for seed, wall in enumerate((65.0, 45.0)):
+        write_run_folder(
+            tmp_path,
+            {
+                "algo": "meso",
+                "env_id": "Hopper-v5",
+                "seed": seed,
+                "status": "ok",
+                "wall_time_s": 15.0,
+                "n_timesteps": 100,
+                "stages": [{"from_step": 0, "wall_time_s": wall - 35.0}, *stages[1:]],
+            },
+            [{"mean_return": 1.0, "q_min_mean": 1.0}, {"mean_return": 2.0, "q_min_mean": 1.0}],
+        )
+    report.write_report(tmp_path, claims=[])
+    assert _table_rows((tmp_path / report.REPORT_FILE).read_text(), "Hopper-v5")["meso"][10] == "55 (35 resumed)"

@@ -41,6 +41,10 @@ COMMITTED = ""
 CHECKPOINT_SETTINGS_FILE = "run_settings.json"
 # Beside a run's checkpoints: the stages (attempts) of the run so far, each with the machine it ran on
 STAGES_FILE = "stages.json"
+# Beside a run's checkpoints while an attempt trains: when it started. An attempt that finds one left there knows
+# that the attempt before it was stopped, and records it as a stage, to its last sign of life (the checkpoints'
+# ``reached`` file, written every 100 steps)
+ATTEMPT_FILE = "attempt.json"
 
 
 class RunRetried(RuntimeError):
@@ -91,6 +95,42 @@ def _stage_record(started_at: str, start: float, from_step: int, reached: int) -
     }
 
 
+def _stopped_attempt(checkpoint_path: Path, stages: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """
+    The stage record of the attempt a stop cut off, from the attempt record it left beside the checkpoints: its
+    steps to the last one it recorded reaching, and its time to then (``stopped: true``); None if the last attempt
+    ended as a stage (or there was none).
+    """
+    from sb3_meso.checkpoint import REACHED_FILE
+
+    try:
+        attempt = json.loads((checkpoint_path / ATTEMPT_FILE).read_text())
+        started, from_step = float(attempt["started"]), int(attempt["from_step"])
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        return {"unreadable": f"{ATTEMPT_FILE}: {type(error).__name__}: {error}"}
+    if any(stage.get("started_at") == attempt.get("started_at") for stage in stages):
+        return None  # stopped after its stage was recorded: nothing of it is missing
+    reached_path = checkpoint_path / REACHED_FILE
+    try:
+        reached, last_alive = int(reached_path.read_text()), reached_path.stat().st_mtime
+    except (OSError, ValueError):  # stopped before step 100 of the attempt, or in the middle of the write
+        reached, last_alive = from_step, started
+    if reached < from_step:  # a reached file of an earlier attempt
+        reached, last_alive = from_step, started
+    return {
+        "from_step": from_step,
+        "reached": reached,
+        "started_at": attempt.get("started_at"),
+        "finished_at": datetime.datetime.fromtimestamp(last_alive, datetime.timezone.utc).isoformat(timespec="seconds"),
+        "wall_time_s": max(0.0, last_alive - started),
+        "host": attempt.get("host"),
+        "cpu": attempt.get("cpu"),
+        "stopped": True,
+    }
+
+
 def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     """
     Train one run into ``out_dir`` with the zoo's ExperimentManager, from its latest exact checkpoint there if it
@@ -111,7 +151,8 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     from sb3_meso.common.numerics import numerics
 
     started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    start = time.perf_counter()
+    # The clock a stopped attempt's time is measured on, against its last write's modification time
+    start, wall_start = time.perf_counter(), time.time()
     th.set_num_threads(spec.n_threads)
 
     exp_manager = experiment_manager(spec, out_dir)
@@ -146,7 +187,13 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
             info["checkpoint_refused"] = str(error)
             shutil.rmtree(checkpoint_path)
     stages = _read_stages(checkpoint_path) if checkpoints is not None else []
+    if checkpoints is not None and (stopped := _stopped_attempt(checkpoint_path, stages)) is not None:
+        stages.append(stopped)
     from_step = int(model.num_timesteps) if checkpoints is not None else 0
+    if spec.checkpoint_freq > 0:
+        checkpoint_path.mkdir(parents=True, exist_ok=True)
+        attempt = {"started_at": started_at, "started": wall_start, "from_step": from_step, "host": socket.gethostname()}
+        write_file(checkpoint_path / ATTEMPT_FILE, json.dumps({**attempt, "cpu": cpu_model()}).encode())
     try:
         if checkpoints is not None:
             checkpoints.checkpoint_freq = spec.checkpoint_freq
@@ -157,7 +204,6 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
             _learn_rest(exp_manager, model)
         else:
             if spec.checkpoint_freq > 0:
-                checkpoint_path.mkdir(parents=True, exist_ok=True)
                 write_file(checkpoint_path / CHECKPOINT_SETTINGS_FILE, json.dumps(settings, indent=1, sort_keys=True).encode())
                 exp_manager.callbacks.append(
                     ExactCheckpointCallback(checkpoint_path, spec.checkpoint_freq, [metrics], pause_at=pause_at)
@@ -175,8 +221,9 @@ def _train(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     metrics.eval_env.close()
     stages.append(_stage_record(started_at, start, from_step, int(model.num_timesteps)))
     if "paused_at" in info:
-        # Beside the checkpoints, so that the next stage's run.json lists every stage
+        # Beside the checkpoints, so that the next stage's run.json lists every stage; this attempt is one of them
         write_file(checkpoint_path / STAGES_FILE, json.dumps(stages, indent=1).encode())
+        (checkpoint_path / ATTEMPT_FILE).unlink()
     else:
         # The checkpoints served their purpose; a finished run's folder holds its results only
         shutil.rmtree(checkpoint_path, ignore_errors=True)

@@ -30,6 +30,8 @@ from sb3_meso.experiments.report.summary import spread_text
 # Q spikiness leaves out the evaluations at or before learning_starts and this many after it: the jump from the
 # untrained critic to the first fitted one is warm-up, not the instability Fig. 7 shows
 Q_WARMUP_EVALUATIONS = 2
+# The fewest evaluations after the warm-up that Q spikiness is computed from: two changes of Qmin, for their std
+Q_MIN_EVALUATIONS = 3
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,13 @@ def steps_to_threshold(run: Run, threshold: float) -> tuple[float, bool]:
     return float(timesteps.iloc[-1] + interval), True
 
 
+def _q_after_warmup(run: Run) -> np.ndarray:
+    """The replay batch's mean ``Qmin`` at each evaluation after the warm-up (see :func:`q_spikiness`)."""
+    evaluations = run.evaluations
+    after = evaluations[evaluations["timesteps"] > run.learning_starts].iloc[Q_WARMUP_EVALUATIONS:]
+    return after["q_min_mean"].dropna().to_numpy(dtype=np.float64)
+
+
 def q_spikiness(run: Run) -> float:
     """
     The Q spikiness of a run (Fig. 7): the standard deviation of the changes of the replay batch's mean ``Qmin`` from
@@ -101,15 +110,34 @@ def q_spikiness(run: Run) -> float:
     warm-up (those at or before ``learning_starts`` and the ``Q_WARMUP_EVALUATIONS`` after it are left out), divided
     by the mean ``|Qmin|`` over those evaluations (a swing of 10 is large at a Q of 20 and small at 2000).
 
-    :return: the spikiness; NaN with fewer than 3 evaluations left or at a mean level of 0
+    :return: the spikiness; NaN with fewer than ``Q_MIN_EVALUATIONS`` evaluations left or at a mean level of 0
     """
-    evaluations = run.evaluations
-    after = evaluations[evaluations["timesteps"] > run.learning_starts].iloc[Q_WARMUP_EVALUATIONS:]
-    q_values = after["q_min_mean"].dropna().to_numpy(dtype=np.float64)
-    q_changes = np.diff(q_values)
-    if len(q_changes) < 2 or not np.mean(np.abs(q_values)) > 0:
+    q_values = _q_after_warmup(run)
+    if len(q_values) < Q_MIN_EVALUATIONS or not np.mean(np.abs(q_values)) > 0:
         return math.nan
-    return float(np.std(q_changes) / np.mean(np.abs(q_values)))
+    return float(np.std(np.diff(q_values)) / np.mean(np.abs(q_values)))
+
+
+def why_not_measured(measure: str, runs: Sequence[Run]) -> str:
+    """
+    Why ``runs`` have no value of a claim's ``measure`` (:func:`seed_measures`), and what would give one.
+
+    :param measure: the claim's measure
+    :param runs: the runs without a value
+    :return: the reason, for the claims table
+    """
+    if measure == "q_spikiness_relative":
+        counts = sorted(len(_q_after_warmup(run)) for run in runs)
+        if counts[0] >= Q_MIN_EVALUATIONS:
+            return "the mean abs(Qmin) after the warm-up is 0"
+        have = str(counts[0]) if counts[0] == counts[-1] else f"{counts[0]}-{counts[-1]}"
+        return (
+            f"Q spikiness needs {Q_MIN_EVALUATIONS} evaluations with a Qmin after the warm-up (after learning_starts, "
+            f"less the first {Q_WARMUP_EVALUATIONS}), and these runs have {have}; more frequent evaluations measure it"
+        )
+    if measure in ("ctrl_reward", "ctrl_per_step"):
+        return "the env reports no `reward_ctrl`"
+    return f"the runs' last evaluations record no {measure}"
 
 
 def seed_measures(run: Run, thresholds: Sequence[float] = ()) -> dict[str, float]:
@@ -187,7 +215,7 @@ def claim_verdict(
         f"{np.mean(a):.4g} {spread_text(a, '.4g')} vs {np.mean(b):.4g} {spread_text(b, '.4g')} ({len(a)} vs {len(b)} seeds)"
     )
     if min(len(a), len(b)) < MIN_SEEDS_FOR_CI:
-        return "too few seeds for a verdict", numbers, None
+        return "too few seeds for a verdict", f"{numbers}; a verdict needs {MIN_SEEDS_FOR_CI} seeds a side", None
     # Pairs survive only if neither side lost a seed to a missing value
     tests = cell_tests(a, b, paired=paired and len(a) == len(values_a) == len(values_b) == len(b))
     return cell_verdict(tests, higher), numbers, tests
@@ -236,6 +264,11 @@ def claim_rows(
         for claim, threshold in judged:
             values = {name: [m[claim.measure] for m in measures] for name, measures in group.items()}
             verdict, numbers, tests = claim_verdict(values[algo], values[baseline], claim.higher, paired)
+            if verdict == "n/a":  # a side has no value at all: say why
+                unmeasured = [name for name in (algo, baseline) if all(math.isnan(v) for v in values[name])]
+                numbers = "; ".join(
+                    f"not measured for {name}: {why_not_measured(claim.measure, cells[name])}" for name in unmeasured
+                )
             if claim.measure == "final_return":
                 last = {name: np.mean([m["final_return_last"] for m in measures]) for name, measures in group.items()}
                 numbers += f"; last evaluation alone: {last[algo]:.4g} vs {last[baseline]:.4g}"

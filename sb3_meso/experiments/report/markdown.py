@@ -45,10 +45,18 @@ def markdown_table(table: pd.DataFrame) -> str:
             f"| {name} | {row.n_seeds} | {row.timesteps} | {row.final_return_mean:.1f} | {spread} "
             f"| {number_text(row.iqm, '.1f')} | {row.final_return_last:.1f} "
             f"| {number_text(row.action_smoothness, '.4f')} | {number_text(row.ctrl_reward, '.4f')} "
-            f"| {number_text(row.ctrl_reward_max, '.4f')} | {number_text(row.ctrl_per_step, '.5f')} | {row.wall_time_s:.0f} "
+            f"| {number_text(row.ctrl_reward_max, '.4f')} | {number_text(row.ctrl_per_step, '.5f')} "
+            f"| {wall_time_text(row.wall_time_s, row.wall_time_resumed_s)} "
             f"| {row.trained_steps} | {row.gradient_steps} |"
         )
     return "\n".join(lines)
+
+
+def wall_time_text(wall_time_s: float, resumed_s: float) -> str:
+    """A cell's wall time, with the part after resumes beside it (or that only the last attempts are known)."""
+    if math.isnan(resumed_s):
+        return f"{wall_time_s:.0f} (last attempts only)"
+    return f"{wall_time_s:.0f} ({resumed_s:.0f} resumed)" if resumed_s > 0 else f"{wall_time_s:.0f}"
 
 
 # --- claims ----------------------------------------------------------------------------------------------------
@@ -278,7 +286,10 @@ def header_lines(
         "smoothness: mean |a_t - a_(t-1)| in env action units (lower is smoother); control reward: episode sum of "
         "`reward_ctrl` (closer to 0 is cheaper; n/a when the env does not report it), mean over seeds, and as the "
         "paper's Table II reports it, the largest (closest to 0) over the seeds, and per step (the episode sum over "
-        "the mean episode length); all at the last evaluation. Trained env steps and gradient steps: as each run's "
+        "the mean episode length); all at the last evaluation. Wall time: the sum over a run's attempts (those that "
+        "reached a pause or the end, and those a stop cut off, to the last step they recorded), mean over seeds, with "
+        "the part in attempts that continued from a checkpoint in brackets (`resumed`); `last attempts only` where a "
+        "run records a resume but not its earlier attempts. Trained env steps and gradient steps: as each run's "
         '`run.json` records them ("not '
         'recorded" for runs written before it did); a run with 0 gradient steps is marked **did not train**, in a '
         "row of its own, and left out of the claims, the aggregates across tasks and the figures.",

@@ -46,6 +46,7 @@ class Run:
     :param n_timesteps: its budget, which its schedules follow
     :param paused: whether it is paused (``status`` ``paused``) rather than finished
     :param wall_time_s: its wall time (:func:`wall_time`)
+    :param resumed_wall_time_s: the part of it after resumes (:func:`resumed_wall_time`; NaN: not known)
     :param stage_cpus: the CPU model of each of its recorded stages that names one
     :param trained_steps: the environment steps it recorded training (None: not recorded)
     :param gradient_steps: the gradient steps it recorded taking (None: not recorded)
@@ -66,6 +67,7 @@ class Run:
     n_timesteps: int
     paused: bool = False
     wall_time_s: float = math.nan
+    resumed_wall_time_s: float = 0.0
     stage_cpus: tuple[str, ...] = ()
     trained_steps: int | None = None
     gradient_steps: int | None = None
@@ -184,6 +186,7 @@ def _run(stored: StoredRun, evaluations: pd.DataFrame, action_diffs: pd.DataFram
         n_timesteps=int(info["n_timesteps"]),
         paused=stored.paused,
         wall_time_s=wall_time(info),
+        resumed_wall_time_s=resumed_wall_time(info),
         stage_cpus=tuple(str(s["cpu"]) for s in stages if isinstance(s, dict) and s.get("cpu")),
         trained_steps=_count(info.get("trained_steps")),
         gradient_steps=_count(info.get("gradient_steps")),
@@ -254,14 +257,31 @@ def control_per_step(evaluation: pd.Series) -> float:
 
 def wall_time(info: Mapping[str, Any]) -> float:
     """
-    A run's wall time from its ``run.json``: the sum over its recorded stages (every attempt that reached a pause or
-    the end, so a run paused and continued, or resumed after a stop, counts each part once), else its
-    ``wall_time_s`` (runs written before stages were recorded; the time of their last attempt only).
+    A run's wall time from its ``run.json``: the sum over its recorded stages (every attempt: those that reached a
+    pause or the end, and those a stop cut off, to the last step they recorded), else its ``wall_time_s`` (runs
+    written before stages were recorded; the time of their last attempt only).
     """
+    stages = _timed_stages(info)
+    return float(sum(s["wall_time_s"] for s in stages)) if stages else float(info["wall_time_s"])
+
+
+def resumed_wall_time(info: Mapping[str, Any]) -> float:
+    """
+    The part of :func:`wall_time` spent in attempts that continued the run from a checkpoint (after a pause or a
+    stop); NaN for a run that records a resume but no stages, whose earlier attempts' time is not known.
+    """
+    stages = _timed_stages(info)
+    if not stages:
+        return math.nan if info.get("resumed") else 0.0
+    return float(sum(s["wall_time_s"] for s in stages if s.get("from_step", 0) > 0))
+
+
+def _timed_stages(info: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+    """A run's stage records, if every one of them has its wall time (else none: the sum would miss a part)."""
     stages = info.get("stages")
-    if isinstance(stages, list) and stages and all(isinstance(s, dict) and "wall_time_s" in s for s in stages):
-        return float(sum(s["wall_time_s"] for s in stages))
-    return float(info["wall_time_s"])
+    if isinstance(stages, list) and stages and all(isinstance(s, dict) and _is_number(s.get("wall_time_s")) for s in stages):
+        return stages
+    return []
 
 
 def machines_text(runs: Sequence[Run]) -> str:

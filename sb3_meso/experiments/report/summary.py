@@ -52,7 +52,8 @@ def summarize(runs: Sequence[Run]) -> pd.DataFrame:
         follow), ``final_return_mean`` (mean over seeds of each run's mean return over its final window,
         :func:`~sb3_meso.experiments.report.runs.final_window`), ``ci_low, ci_high, iqm, final_return_last`` (the last
         evaluation alone), ``action_smoothness, ctrl_reward, ctrl_reward_max`` (Table II: the largest over the seeds
-        of their 10-episode mean, as the paper reports it), ``ctrl_per_step, wall_time_s, final_return_min,
+        of their 10-episode mean, as the paper reports it), ``ctrl_per_step, wall_time_s,
+        wall_time_resumed_s`` (the part after resumes), ``final_return_min,
         final_return_max, trained_steps, gradient_steps, did_not_train`` (``ci_low``/``ci_high``: the t-interval
         whatever the number of seeds; the Markdown table shows the range instead below ``MIN_SEEDS_FOR_CI`` seeds)
     """
@@ -89,6 +90,8 @@ def _row_numbers(group: Sequence[Run]) -> dict[str, Any]:
         "ctrl_reward_max": float(np.nanmax(ctrl)) if not np.all(np.isnan(ctrl)) else math.nan,
         "ctrl_per_step": nanmean([control_per_step(f) for f in finals]),
         "wall_time_s": float(np.mean([r.wall_time_s for r in group])),
+        # NaN when a run's earlier attempts are not recorded (its wall time is then its last attempt's)
+        "wall_time_resumed_s": float(np.mean([r.resumed_wall_time_s for r in group])),
         "final_return_min": float(np.min(returns)),
         "final_return_max": float(np.max(returns)),
         "trained_steps": steps_text([(r.seed, r.trained_steps) for r in group]),
