@@ -103,7 +103,7 @@ def _link_refusal(path: Path) -> str:
     """Why ``path``, a symbolic link below the results folder, stops a write there."""
     return (
         f"{path} is a symbolic link (to {os.readlink(path)}): sb3-meso compare does not read, write or delete through "
-        "links in a results folder; replace it by a real file or folder, or use another --results-dir"
+        "links in a results folder; replace it by a real file or folder, or use another `results_dir`"
     )
 
 
@@ -445,13 +445,13 @@ class ResultsStore:
         except Timeout:
             raise ResultsFolderBusy(
                 f"{self.root} is in use by another `sb3-meso compare` (it holds {lock_path}); "
-                "wait for it to finish, or use another --results-dir"
+                "wait for it to finish, or use another `results_dir`"
             ) from None
         except OSError as error:
             # A file, a path below a file, a read-only folder: one line, not a traceback
             reason = error if isinstance(error, ResultsFolderUnusable) or not error.strerror else error.strerror
             raise ResultsFolderUnusable(
-                f"{self.root} cannot be used as a results folder ({reason}); use another --results-dir"
+                f"{self.root} cannot be used as a results folder ({reason}); use another `results_dir`"
             ) from None
         try:
             yield

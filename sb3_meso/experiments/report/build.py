@@ -127,7 +127,7 @@ def write_report(
         thresholds = [*plan.thresholds, *(t for t in thresholds if t not in plan.thresholds)]
     claims = claims if claims is not None else (("meso", "sac"),)
     if unknown := sorted({env for env, _ in thresholds} - {r.env_id for r in runs}):
-        raise ReportError(f"--threshold names {', '.join(unknown)}, which has no usable runs in {results_dir}")
+        raise ReportError(f"`threshold` names {', '.join(unknown)}, which has no usable runs in {results_dir}")
     stage = stage_text(runs)
     in_stage = f" ({stage})" if stage else ""
     figures = figures_folder(output_dir)

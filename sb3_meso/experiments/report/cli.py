@@ -10,6 +10,7 @@ import argparse
 import math
 import sys
 
+from sb3_meso.experiments.arguments import as_options
 from sb3_meso.experiments.report.build import ReportError, write_report
 
 
@@ -76,7 +77,9 @@ def main(argv: list[str] | None = None) -> None:
             args.results_dir, args.output_dir, pairs if args.claims is not None else None, args.at, thresholds
         )
     except ReportError as error:
-        raise SystemExit(f"sb3-meso report: {error} (nothing was written)") from None
+        # The library names its settings by field (`threshold`): shown here by their options (--threshold)
+        options = {action.dest: action.option_strings[0] for action in parser._actions if action.option_strings}
+        raise SystemExit(f"sb3-meso report: {as_options(str(error), options)} (nothing was written)") from None
     except OSError as error:
         # An output folder that is a file, below a file or read-only: one line, as for an unusable results folder
         output = args.output_dir or args.results_dir
