@@ -187,6 +187,18 @@ def test_importing_loads_no_training_stack_and_keeps_the_backend(module, loaded)
     assert result.stdout.strip() == loaded
 
 
+def test_a_report_s_data_reads_with_the_standard_library_only():
+    """``benchmarks/at_a_glance.py`` reads ``report.json`` with the machine's Python, before any install."""
+    code = (
+        "import sys\n"
+        "from sb3_meso.experiments.report.data import read_report_data\n"
+        "print([name for name in ('numpy', 'pandas', 'matplotlib', 'yaml', 'torch') if name in sys.modules])\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
+
+
 # Each module is imported first in a process of its own, forked from one that has loaded the third-party libraries
 # but no sb3_meso module: an import cycle inside the package shows as it would in a fresh interpreter, and the
 # children do not each pay for importing torch again.
@@ -306,7 +318,7 @@ def test_one_atomic_writer_of_the_standard_library_serves_the_report_the_store_a
     assert {
         "sb3_meso.checkpoint",
         "sb3_meso.experiments.store",
-        "sb3_meso.experiments.report",
+        "sb3_meso.experiments.report.build",
         "sb3_meso.experiments.report.figures",
         "sb3_meso.experiments.runner",
     } <= writers

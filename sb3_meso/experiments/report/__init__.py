@@ -48,7 +48,26 @@ The modules, one job each:
 - :mod:`~sb3_meso.experiments.report.cli`: ``sb3-meso report`` (argparse and exit status).
 """
 
-from sb3_meso.experiments.report.build import CLAIMS_FILE, REPORT_FILE, SUMMARY_FILE, ReportError, write_report
-from sb3_meso.experiments.report.cli import main
+from __future__ import annotations
 
-__all__ = ["CLAIMS_FILE", "REPORT_FILE", "SUMMARY_FILE", "ReportError", "main", "write_report"]
+import importlib
+from typing import Any
+
+# Loaded on first use (PEP 562), so that reading a report's data (``report.data``, the standard library only) does
+# not load pandas and matplotlib with the rest of the report
+_EXPORTS = {
+    "CLAIMS_FILE": "build",
+    "REPORT_FILE": "build",
+    "SUMMARY_FILE": "build",
+    "ReportError": "build",
+    "write_report": "build",
+    "main": "cli",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
