@@ -26,6 +26,14 @@ verifies the checkpoint whole before it reads anything of it (the manifest again
 format requires, the replay buffer's chain against its position, every file against its record), refuses one that
 does not match, and refuses a folder with a symbolic link anywhere below it (:func:`refuse_links`).
 
+**Loading runs no code from the folder.** The hashes detect damage and mix-ups, not forgery: whoever can write the
+folder can re-hash it. So the pickles (``state.pkl``, each env layer's state in it, the model zip's serialized
+entries) are read by an unpickler that resolves only the globals an exact checkpoint holds
+(:data:`CHECKPOINT_GLOBALS`: NumPy arrays and generators, torch tensors, spaces, SB3's schedules, noises, buffer and
+policy classes) and refuses any other (a ``__reduce__`` payload, a lambda) with :class:`CheckpointError` before it is
+called; SB3's ``load`` is given every object of the zip as ``custom_objects``, so it unpickles nothing.
+``trust_code=True`` loads without the allowlist, running whatever the folder holds.
+
 **Stages of one run.** ``ExactCheckpointCallback(..., pause_at=N)`` pauses the run at the first rollout start at or
 after step ``N``: it writes a checkpoint there and raises :class:`TrainingPaused` out of ``learn``. The run keeps the
 schedule of its whole budget (``learn(1_000_000)`` paused at 200000 has the learning rate, ``alpha'`` and progress of
@@ -35,6 +43,7 @@ run that never paused.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import datetime
 import hashlib
@@ -59,6 +68,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
 from sb3_meso.common.numerics import INSTRUCTION_SET, SWITCHES, numerics
+from sb3_meso.common.persistence import saved_attributes
 from sb3_meso.files import TEMPORARY_SUFFIX, links_below, sync_folder, write_file
 
 CHECKPOINT_FORMAT = 3
@@ -271,7 +281,8 @@ def _layer_state(layer: Any) -> dict[str, Any]:
 def _set_layer_state(layer: Any, saved: dict[str, Any]) -> None:
     if type(layer).__qualname__ != saved["class"]:
         raise CheckpointError(f"the env to resume has a {type(layer).__qualname__} where the checkpoint has {saved['class']}")
-    attributes = pickle.loads(saved["attributes"])
+    # A copy: the MuJoCo state is taken out of it
+    attributes = dict(saved["attributes"])
     mj_data = attributes.pop("data", None)
     if mj_data is not None and type(mj_data).__module__.startswith("mujoco"):
         import mujoco
@@ -299,7 +310,10 @@ def envs_state(env: VecEnv) -> dict[str, Any]:
 
 
 def set_envs_state(env: VecEnv, saved: dict[str, Any]) -> None:
-    """Put ``env``, built as the saved one, into the state :func:`envs_state` saved."""
+    """
+    Put ``env``, built as the saved one, into the state :func:`envs_state` saved, as :func:`load_checkpoint` read it
+    (each layer's attributes unpickled).
+    """
     layers = _vec_layers(env)
     if len(layers) != len(saved["vec_layers"]) or len(getattr(layers[-1], "envs", [])) != len(saved["envs"]):
         raise CheckpointError("the env to resume is not built as the checkpointed one (other wrappers or number of envs)")
@@ -349,6 +363,192 @@ def _apply_buffer_chunk(buffer: ReplayBuffer, path: Path) -> None:
         rows = chunk["rows"]
         for name, array in arrays.items():
             array[rows] = chunk[name]
+
+
+# --- reading a checkpoint without running code from it ---------------------------------------------------------------
+
+# Every global that the pickles of an exact checkpoint refer to (state.pkl, each env layer's attributes in it, the
+# model zip's serialized entries), as (module, name): found by writing checkpoints of MeSO, MeSOTQC, MeSOCrossQ, SAC,
+# TD3, TQC, CrossQ and PPO on Pendulum-v1, InvertedPendulum-v5 and HalfCheetah-v5 (2 envs), with gSDE, both action
+# noises, VecNormalize, a zoo learning-rate schedule, ``activation_fn=nn.ReLU`` and PaperMetricsCallback's state,
+# and logging each lookup. Nothing else is resolved: unpickling calls what it resolves (a class with any arguments,
+# ``Monitor(env, filename)`` truncating a file), so the list names classes and functions one by one, never a module,
+# and holds no dotted name (protocol 4 resolves a name such as "os.system" attribute by attribute, from any module
+# that imports os).
+CHECKPOINT_GLOBALS: frozenset[tuple[str, str]] = frozenset(
+    {
+        # NumPy arrays, dtypes and scalars (NumPy 2 writes numpy._core, NumPy 1 numpy.core); a dtype kept as its
+        # scalar type (NormalActionNoise's float32)
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy", "float32"),
+        ("numpy", "float64"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "scalar"),
+        ("numpy._core.numeric", "_frombuffer"),
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy.core.numeric", "_frombuffer"),
+        # NumPy generators (each env's and space's np_random: a Generator on a PCG64 and its SeedSequence)
+        ("numpy.random._pickle", "__generator_ctor"),
+        ("numpy.random._pickle", "__bit_generator_ctor"),
+        ("numpy.random._pcg64", "PCG64"),
+        ("numpy.random.bit_generator", "SeedSequence"),
+        ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
+        # torch tensors (torch's generator states are ByteTensors); torch's own storage loader runs a full unpickle,
+        # and is replaced by a weights-only one (_SUBSTITUTES)
+        ("torch._utils", "_rebuild_tensor_v2"),
+        ("torch.storage", "_load_from_bytes"),
+        # Containers: gymnasium's and torch's OrderedDicts, SB3's episode-info deques
+        ("collections", "OrderedDict"),
+        ("collections", "deque"),
+        # A MuJoCo env's simulator state (rebuilt by MjData's own __setstate__, then copied with mj_copyData)
+        ("mujoco._structs", "MjData"),
+        # Spaces (the model zip's observation and action spaces)
+        ("gymnasium.spaces.box", "Box"),
+        ("gymnasium.spaces.dict", "Dict"),
+        ("gymnasium.spaces.discrete", "Discrete"),
+        ("gymnasium.spaces.multi_binary", "MultiBinary"),
+        ("gymnasium.spaces.multi_discrete", "MultiDiscrete"),
+        # SB3's objects in the model zip and the state: action noise, schedules, train_freq, buffer classes, the
+        # statistics of VecNormalize
+        ("stable_baselines3.common.noise", "NormalActionNoise"),
+        ("stable_baselines3.common.noise", "OrnsteinUhlenbeckActionNoise"),
+        ("stable_baselines3.common.noise", "VectorizedActionNoise"),
+        ("stable_baselines3.common.utils", "ConstantSchedule"),
+        ("stable_baselines3.common.utils", "FloatSchedule"),
+        ("stable_baselines3.common.utils", "LinearSchedule"),
+        ("stable_baselines3.common.type_aliases", "TrainFreq"),
+        ("stable_baselines3.common.type_aliases", "TrainFrequencyUnit"),
+        ("stable_baselines3.common.buffers", "ReplayBuffer"),
+        ("stable_baselines3.common.buffers", "DictReplayBuffer"),
+        ("stable_baselines3.common.buffers", "NStepReplayBuffer"),
+        ("stable_baselines3.common.buffers", "RolloutBuffer"),
+        ("stable_baselines3.common.buffers", "DictRolloutBuffer"),
+        ("stable_baselines3.common.running_mean_std", "RunningMeanStd"),
+        # The zoo's learning-rate schedule (``lin_7.3e-4`` in a hyperparameter file)
+        ("rl_zoo3.utils", "SimpleLinearSchedule"),
+        # The policy classes of the algorithms with exact checkpoints (MlpPolicy, CnnPolicy, MultiInputPolicy)
+        ("sb3_meso.meso.policies", "MeSOPolicy"),
+        ("sb3_meso.meso.policies", "CnnPolicy"),
+        ("sb3_meso.meso.policies", "MultiInputPolicy"),
+        ("stable_baselines3.sac.policies", "SACPolicy"),
+        ("stable_baselines3.sac.policies", "CnnPolicy"),
+        ("stable_baselines3.sac.policies", "MultiInputPolicy"),
+        ("stable_baselines3.td3.policies", "TD3Policy"),
+        ("stable_baselines3.td3.policies", "CnnPolicy"),
+        ("stable_baselines3.td3.policies", "MultiInputPolicy"),
+        ("sb3_contrib.tqc.policies", "TQCPolicy"),
+        ("sb3_contrib.tqc.policies", "CnnPolicy"),
+        ("sb3_contrib.tqc.policies", "MultiInputPolicy"),
+        ("sb3_contrib.crossq.policies", "CrossQPolicy"),
+        ("stable_baselines3.common.policies", "ActorCriticPolicy"),
+        ("stable_baselines3.common.policies", "ActorCriticCnnPolicy"),
+        ("stable_baselines3.common.policies", "MultiInputActorCriticPolicy"),
+        # Activation functions of policy_kwargs (the hyperparameter files' ``activation_fn=nn.ReLU``)
+        ("torch.nn.modules.activation", "ReLU"),
+        ("torch.nn.modules.activation", "Tanh"),
+        ("torch.nn.modules.activation", "ELU"),
+        ("torch.nn.modules.activation", "LeakyReLU"),
+        ("torch.nn.modules.activation", "SiLU"),
+        ("torch.nn.modules.activation", "GELU"),
+    }
+)
+
+
+def _storage_weights_only(data: bytes) -> Any:
+    """
+    A torch storage pickled inside a checkpoint, read by torch's weights-only unpickler: what
+    ``torch.storage._load_from_bytes`` does, but for its ``weights_only=False``, which unpickles anything.
+    """
+    return th.load(io.BytesIO(data), weights_only=True)
+
+
+# The allowed globals that are not resolved as they are, but replaced by a safe equivalent
+_SUBSTITUTES = {("torch.storage", "_load_from_bytes"): _storage_weights_only}
+
+
+class _CheckpointUnpickler(pickle.Unpickler):
+    """
+    Unpickles a checkpoint's data and resolves only :data:`CHECKPOINT_GLOBALS` ("Restricting Globals" of Python's
+    :mod:`pickle` documentation): whatever else a pickle refers to is refused before it is resolved, so nothing it
+    names is called.
+
+    :param file: the pickle
+    :param source: what it is, for the refusal (``.../state.pkl``, an entry of the model zip)
+    :param hint: what the refusal says to do
+    """
+
+    def __init__(self, file: io.BufferedIOBase, source: str, hint: str):
+        super().__init__(file)
+        self.source = source
+        self.hint = hint
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in CHECKPOINT_GLOBALS:
+            if module.split(".")[0] == "cloudpickle":
+                what = f"holds code stored by value (cloudpickle's {module}.{name}: a lambda, a closure or a local class)"
+            else:
+                what = f"refers to {module}.{name}, which an exact checkpoint never holds"
+            raise CheckpointError(f"{self.source} {what}: loading it could run code, so nothing of it is called; {self.hint}")
+        return _SUBSTITUTES.get((module, name)) or super().find_class(module, name)
+
+
+def _unpickle(data: bytes, source: str, hint: str, trust_code: bool) -> Any:
+    """
+    ``data`` unpickled through :class:`_CheckpointUnpickler` (``trust_code``: by :func:`pickle.loads`, unrestricted).
+
+    :raise CheckpointError: it refers to a global outside :data:`CHECKPOINT_GLOBALS`
+    """
+    return pickle.loads(data) if trust_code else _CheckpointUnpickler(io.BytesIO(data), source, hint).load()
+
+
+_TRUST_HINT = (
+    "pass trust_code=True only if you trust everyone who can write the folder (it then runs whatever the folder holds)"
+)
+# The keys of an env layer's saved state (_layer_state), whose attributes are a pickle of their own
+_LAYER_KEYS = frozenset({"class", "attributes", "space_generators"})
+
+
+def _read_state(path: Path, trust_code: bool) -> dict[str, Any]:
+    """
+    ``state.pkl``, and each env layer's attributes in it (a pickle of their own, :func:`_layer_state`), unpickled:
+    all of it is read, and refused if it must be, before any of it is used.
+    """
+    source = str(path)
+
+    def layers_read(value: Any) -> Any:
+        if isinstance(value, dict) and value.keys() == _LAYER_KEYS and isinstance(value["attributes"], bytes):
+            attributes = _unpickle(value["attributes"], f"{source} ({value['class']}'s state)", _TRUST_HINT, trust_code)
+            return {**value, "attributes": attributes}
+        if isinstance(value, dict):
+            return {key: layers_read(item) for key, item in value.items()}
+        if isinstance(value, list):
+            return [layers_read(item) for item in value]
+        return value
+
+    return layers_read(_unpickle(path.read_bytes(), source, _TRUST_HINT, trust_code))
+
+
+def _model_objects(path: Path, given: dict[str, Any]) -> dict[str, Any]:
+    """
+    The model zip's serialized entries (SB3 cloudpickles them into its ``data`` JSON), unpickled through
+    :class:`_CheckpointUnpickler`, with the objects ``given`` for the entries it holds (not read): passed to SB3's
+    ``load`` as ``custom_objects``, so that it unpickles nothing.
+
+    :param path: the model zip
+    :param given: the caller's ``custom_objects``
+    """
+    objects = dict(given)
+    for key, item in saved_attributes(path).items():
+        if key not in given and isinstance(item, dict) and ":serialized:" in item:
+            hint = (
+                f"if it is yours (a lambda or closure schedule, say), pass it to the load as custom_objects={{{key!r}: "
+                "...} (SB3 keeps a learning-rate schedule twice: pass it as 'learning_rate' and as 'lr_schedule'), "
+                f"or {_TRUST_HINT}"
+            )
+            objects[key] = _unpickle(base64.b64decode(item[":serialized:"]), f"{path}'s entry {key!r}", hint, False)
+    return objects
 
 
 # --- checkpoints --------------------------------------------------------------------------------------------------
@@ -748,6 +948,7 @@ def load_checkpoint(
     env: VecEnv,
     allow_version_change: bool = False,
     callbacks_with_state: Sequence[BaseCallback] = (),
+    trust_code: bool = False,
     **load_kwargs: Any,
 ) -> tuple[BaseAlgorithm, ExactCheckpointCallback]:
     """
@@ -765,10 +966,16 @@ def load_checkpoint(
         exact
     :param callbacks_with_state: fresh instances of the callbacks the run checkpointed the state of, in the same
         order (see :class:`ExactCheckpointCallback`); they continue from it
-    :param load_kwargs: passed to ``algorithm_class.load``
+    :param trust_code: unpickle the checkpoint as it is, without the allowlist (:data:`CHECKPOINT_GLOBALS`): this
+        runs whatever code the folder holds, so only for a folder that no one but you can write (a lambda or closure
+        schedule of your own is better passed in ``custom_objects``)
+    :param load_kwargs: passed to ``algorithm_class.load``; a ``custom_objects`` there replaces the model zip's
+        entries it names (they are not read), and the checkpoint's own objects fill the others
     :return: the model, and the checkpoint callback to pass to ``learn`` (it continues the same checkpoint chain, at
         the run's ``checkpoint_freq`` unless it is set anew)
-    :raise CheckpointError: no usable checkpoint, or one of another run or version
+    :raise CheckpointError: no usable checkpoint, one of another run or version, or one whose pickles refer to a
+        global outside :data:`CHECKPOINT_GLOBALS` (a ``__reduce__`` payload, a lambda): it is refused before anything
+        of it is called
     """
     refuse_links(save_path)
     checkpoint = _latest_checkpoint(save_path)
@@ -787,6 +994,11 @@ def load_checkpoint(
             f"{checkpoint} was written by other code or library versions ({changed}: checkpoint's, this process's); "
             "pass allow_version_change=True to resume anyway (the run then records that it was not exact)"
         )
+    # Every pickle of the checkpoint is read before any of it is used; the model zip's by this module, so that SB3's
+    # load, given them all as custom_objects, unpickles nothing (its .pth files it reads with weights_only=True)
+    state = _read_state(checkpoint / STATE_FILE, trust_code)
+    if not trust_code:
+        load_kwargs["custom_objects"] = _model_objects(checkpoint / MODEL_FILE, load_kwargs.get("custom_objects") or {})
     # force_reset=False: the run goes on from its last observation, as uninterrupted (SB3's default resets the env)
     model = algorithm_class.load(checkpoint / MODEL_FILE, env=env, force_reset=False, **load_kwargs)
     switched, moved = _numerics_changes(identity["numerics"], model)
@@ -808,9 +1020,6 @@ def load_checkpoint(
             f"{checkpoint} is damaged: it records a replay buffer of {buffer_meta.get('buffer_size')} rows, its model "
             f"has {'none' if buffer is None else buffer.buffer_size}"
         )
-    with open(checkpoint / STATE_FILE, "rb") as file:
-        state = pickle.load(file)
-
     if len(callbacks_with_state) != len(state["callbacks"]):
         raise CheckpointError(
             f"{checkpoint} holds the state of {len(state['callbacks'])} callback(s), {len(callbacks_with_state)} given"
@@ -876,6 +1085,7 @@ def resume(
     allow_version_change: bool = False,
     learn_kwargs: dict[str, Any] | None = None,
     pause_at: int | None = None,
+    trust_code: bool = False,
     **load_kwargs: Any,
 ) -> BaseAlgorithm:
     """
@@ -892,7 +1102,9 @@ def resume(
     """
     others = callback if isinstance(callback, list) else [] if callback is None else [callback]
     stateful = [other for other in others if hasattr(other, "restore_checkpoint_state")]
-    model, checkpoints = load_checkpoint(save_path, algorithm_class, env, allow_version_change, stateful, **load_kwargs)
+    model, checkpoints = load_checkpoint(
+        save_path, algorithm_class, env, allow_version_change, stateful, trust_code, **load_kwargs
+    )
     if checkpoint_freq is not None:
         checkpoints.checkpoint_freq = checkpoint_freq
     checkpoints.pause_at = pause_at

@@ -4,16 +4,19 @@ import copy
 import errno
 import hashlib
 import json
+import pickle
 import shutil
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
+import cloudpickle
 import numpy as np
 import pandas as pd
 import pytest
 import torch as th
+from checkpoint_forgery import Payload, edit_manifest, plant_in_model_zip, plant_in_state, replace_file
 from conftest import RecordingLogger
 from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import PPO, SAC, TD3
@@ -411,18 +414,6 @@ def killed_run(killed_at_550, tmp_path) -> Path:
     return save_path
 
 
-def edit_manifest(save_path: Path, edit, rehash: bool) -> None:
-    """Edit the latest checkpoint's manifest as a person would; ``rehash``: and its recorded hash to match."""
-    manifest_path = checkpoint_dirs(save_path)[-1] / checkpoint_module.MANIFEST_FILE
-    manifest = json.loads(manifest_path.read_text())
-    edit(manifest, save_path)
-    manifest_path.write_text(json.dumps(manifest, indent=1))
-    if rehash:
-        record = save_path / checkpoint_module.MANIFESTS_FILE
-        digest = hashlib.sha256(manifest_path.read_bytes()).hexdigest()
-        record.write_text(json.dumps({manifest_path.parent.name: digest}))
-
-
 def set_pos(manifest, save_path):
     assert manifest["replay_buffer"]["pos"] == 500
     manifest["replay_buffer"]["pos"] = 400
@@ -543,3 +534,107 @@ def test_a_link_planted_at_reached_during_a_run_is_not_written_through(tmp_path)
     with pytest.raises(CheckpointError, match=r"run/reached is a symbolic link"):
         new_model("meso", "Pendulum-v1").learn(TOTAL, callback=[ExactCheckpointCallback(save_path, FREQ), plant])
     assert outside.read_text() == "keep me"
+
+
+# --- issue 38: loading a checkpoint runs no code from it -----------------------------------------------------------
+
+
+def plant_in_a_wrapper(marker):
+    """The payload among the attributes of the env's Monitor (a pickle of their own inside state.pkl)."""
+
+    def plant(state):
+        monitor = state["envs"]["envs"][0][0]
+        assert monitor["class"] == "Monitor"
+        monitor["attributes"] = pickle.dumps({**pickle.loads(monitor["attributes"]), "planted": Payload(marker)})
+
+    return plant
+
+
+PLANTED = {
+    "state.pkl": (
+        lambda marker: lambda state: state["logger"]["values"].update(planted=Payload(marker)),
+        r"checkpoint_500/state.pkl refers to posix.system",
+    ),
+    "a wrapper's state in state.pkl": (
+        plant_in_a_wrapper,
+        r"checkpoint_500/state.pkl \(Monitor's state\) refers to posix.system",
+    ),
+}
+
+
+@pytest.mark.parametrize("where", list(PLANTED))
+def test_a_payload_planted_in_the_state_is_refused_and_not_run(killed_run, tmp_path, where):
+    """A ``__reduce__`` payload, with every hash made to match: refused by name before it is called."""
+    marker = tmp_path / "outside" / "ran"
+    plant, message = PLANTED[where]
+    plant_in_state(killed_run, plant(marker))
+    with pytest.raises(CheckpointError, match=rf"{message}, which an exact checkpoint never holds: loading it could run"):
+        load_checkpoint(killed_run, MeSO, new_env("Pendulum-v1"))
+    assert not marker.exists()
+
+
+def test_a_payload_planted_in_the_model_zip_is_refused_and_not_run(killed_run, tmp_path):
+    marker = tmp_path / "outside" / "ran"
+    plant_in_model_zip(killed_run, "lr_schedule", Payload(marker))
+    with pytest.raises(CheckpointError, match=r"model.zip's entry 'lr_schedule' refers to posix.system, which an exact"):
+        load_checkpoint(killed_run, MeSO, new_env("Pendulum-v1"))
+    assert not marker.exists()
+
+
+def test_a_global_named_through_an_allowed_module_is_refused(killed_run, tmp_path):
+    """Protocol 4 resolves a dotted name as attributes: ``os.system`` of a module that imports os."""
+
+    def text(value: str) -> bytes:
+        return b"\x8c" + bytes([len(value)]) + value.encode()
+
+    marker = tmp_path / "outside" / "ran"
+    # PROTO 4, STACK_GLOBAL("stable_baselines3.common.utils", "os.system"), ("touch marker",), REDUCE, STOP
+    dotted = b"\x80\x04" + text("stable_baselines3.common.utils") + text("os.system") + b"\x93"
+    replace_file(killed_run, "state.pkl", dotted + text(f"touch '{marker}'") + b"\x85R.")
+    with pytest.raises(CheckpointError, match=r"refers to stable_baselines3.common.utils.os.system, which an exact"):
+        load_checkpoint(killed_run, MeSO, new_env("Pendulum-v1"))
+    assert not marker.exists()
+
+
+def closure_schedule(initial: float):
+    """A learning-rate schedule that cloudpickle stores by value (a closure: its code goes into the model zip)."""
+
+    def schedule(progress_remaining: float) -> float:
+        return initial * progress_remaining
+
+    return schedule
+
+
+def test_a_closure_schedule_is_refused_then_resumes_given_or_trusted(tmp_path):
+    schedule = closure_schedule(1e-3)
+    full = uninterrupted("meso", "Pendulum-v1", tmp_path, learning_rate=schedule)
+    model = new_model("meso", "Pendulum-v1", learning_rate=schedule)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
+    shutil.copytree(tmp_path / "run", tmp_path / "trusted")
+    with pytest.raises(CheckpointError, match=r"model.zip's entry '(learning_rate|lr_schedule)' holds code stored by value"):
+        load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"))
+    with pytest.raises(CheckpointError, match=r"entry 'lr_schedule' holds code.*custom_objects=\{'lr_schedule': \.\.\.\}"):
+        load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"), custom_objects={"learning_rate": schedule})
+    given = dict(learning_rate=schedule, lr_schedule=schedule)
+    assert_same_run(full, resume(tmp_path / "run", MeSO, new_env("Pendulum-v1"), custom_objects=given))
+    assert_same_run(full, resume(tmp_path / "trusted", MeSO, new_env("Pendulum-v1"), trust_code=True))
+
+
+def test_the_zoo_s_schedule_and_activation_resume_without_trust_and_without_cloudpickle(tmp_path, monkeypatch):
+    """``lin_7.3e-4`` and ``activation_fn=nn.ReLU`` in a hyperparameter file: classes, allowed; SB3 unpickles nothing."""
+    from rl_zoo3.utils import linear_schedule
+
+    def zoo_model():
+        zoo = dict(learning_rate=linear_schedule(7.3e-4), policy_kwargs=dict(net_arch=[16, 16], activation_fn=th.nn.ReLU))
+        return SAC("MlpPolicy", new_env("Pendulum-v1"), **{**copy.deepcopy(OFF_POLICY), **zoo})
+
+    full = zoo_model().learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "uninterrupted", FREQ))
+    with pytest.raises(KeyboardInterrupt):
+        zoo_model().learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
+
+    def no_cloudpickle(data):
+        raise AssertionError("SB3 unpickled an entry of the model zip")
+
+    monkeypatch.setattr(cloudpickle, "loads", no_cloudpickle)
+    assert_same_run(full, resume(tmp_path / "run", SAC, new_env("Pendulum-v1")))
