@@ -91,13 +91,14 @@ _PREFIX = "checkpoint_"
 _STAGING_SUFFIX = ".staging"
 
 # Layer attributes that are not state of the run: the inner layer (saved on its own), constants rebuilt by the
-# constructor, and resources. Spaces are restored through their generators only, so that the objects shared between
-# layers (and with the model) stay shared.
+# constructor (a VecEnvWrapper's class_attributes, whose mappingproxy does not pickle), and resources. Spaces are
+# restored through their generators only, so that the objects shared between layers (and with the model) stay shared.
 _NOT_STATE = frozenset(
     {
         "env",
         "envs",
         "venv",
+        "class_attributes",
         "model",
         "mujoco_renderer",
         "results_writer",

@@ -23,6 +23,7 @@ from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_meso import MeSO, MeSOCrossQ, MeSOTQC
 from sb3_meso import checkpoint as checkpoint_module
@@ -162,6 +163,23 @@ def test_ornstein_uhlenbeck_noise_continues_its_process(tmp_path):
     noise = dict(action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), 0.3 * np.ones(1)))
     resumed, _ = interrupted("td3", "Pendulum-v1", tmp_path, crashes=[230], **noise)
     assert_same_run(full, resumed)
+
+
+def test_a_vec_normalize_run_resumes_exactly(tmp_path):
+    """VecNormalize's running statistics and last observation and reward continue as uninterrupted."""
+
+    def normalized_model():
+        return MeSO("MlpPolicy", VecNormalize(new_env("Pendulum-v1")), **copy.deepcopy(CASES["meso"][1]))
+
+    full = normalized_model()
+    full.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "uninterrupted", FREQ))
+    with pytest.raises(KeyboardInterrupt):
+        normalized_model().learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
+    resumed = resume(tmp_path / "run", MeSO, VecNormalize(new_env("Pendulum-v1")))
+    assert_same_run(full, resumed)
+    for name in ("obs_rms", "ret_rms"):
+        statistics_a, statistics_b = getattr(full.get_env(), name), getattr(resumed.get_env(), name)
+        assert np.array_equal(statistics_a.mean, statistics_b.mean) and np.array_equal(statistics_a.var, statistics_b.var)
 
 
 @pytest.mark.parametrize("case", ["ppo", "sac", "meso"])
