@@ -269,14 +269,21 @@ def _env_layers(env: Any) -> list[Any]:
 
 
 def _layer_state(layer: Any) -> dict[str, Any]:
+    """
+    An env layer's state: its attributes pickled, refused where the checkpoint could not be read back without
+    running code (an attribute of a class outside :data:`CHECKPOINT_GLOBALS`), so that a run is stopped at its first
+    checkpoint rather than resumed inexactly, or only with ``trust_code``, later.
+    """
+    layer_name = type(layer).__qualname__
     state = {key: value for key, value in vars(layer).items() if key not in _NOT_STATE}
     spaces = {name: getattr(vars(layer)[name], "_np_random", None) for name in _SPACES if vars(layer).get(name) is not None}
     try:
-        return {"class": type(layer).__qualname__, "attributes": pickle.dumps(state), "space_generators": spaces}
+        attributes = pickle.dumps(state)
     except Exception as error:
-        raise CheckpointError(
-            f"the state of {type(layer).__qualname__} cannot be saved ({type(error).__name__}: {error})"
-        ) from error
+        raise CheckpointError(f"the state of {layer_name} cannot be saved ({type(error).__name__}: {error})") from error
+    # Read back as a resume reads it: what it refuses is refused now, naming the wrapper
+    _unpickle(attributes, f"the state of {layer_name}", _WRITE_HINT, trust_code=False)
+    return {"class": layer_name, "attributes": attributes, "space_generators": spaces}
 
 
 def _set_layer_state(layer: Any, saved: dict[str, Any]) -> None:
@@ -504,6 +511,10 @@ def _unpickle(data: bytes, source: str, hint: str, trust_code: bool) -> Any:
     return pickle.loads(data) if trust_code else _CheckpointUnpickler(io.BytesIO(data), source, hint).load()
 
 
+_WRITE_HINT = (
+    "an exact checkpoint of this env is refused (a resume could not read it without running code); checkpoint a "
+    "run whose wrappers hold arrays, numbers and the other objects of sb3_meso.checkpoint.CHECKPOINT_GLOBALS"
+)
 _TRUST_HINT = (
     "pass trust_code=True only if you trust everyone who can write the folder (it then runs whatever the folder holds)"
 )

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import cloudpickle
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
@@ -656,3 +657,26 @@ def test_the_zoo_s_schedule_and_activation_resume_without_trust_and_without_clou
 
     monkeypatch.setattr(cloudpickle, "loads", no_cloudpickle)
     assert_same_run(full, resume(tmp_path / "run", SAC, new_env("Pendulum-v1")))
+
+
+class _Opaque:
+    """A class no checkpoint may construct (outside CHECKPOINT_GLOBALS)."""
+
+
+class _WrapperWithOpaqueState(gym.Wrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.opaque = _Opaque()
+
+
+def test_an_env_whose_state_a_resume_could_not_read_is_refused_at_the_first_checkpoint(tmp_path):
+    """Refused when the run starts, naming the wrapper, rather than written and refused (or trusted) at the resume."""
+    env = make_vec_env("Pendulum-v1", n_envs=1, seed=0, wrapper_class=_WrapperWithOpaqueState)
+    model = MeSO("MlpPolicy", env, compile_update=False, **OFF_POLICY)
+    with pytest.raises(
+        CheckpointError,
+        match=r"the state of _WrapperWithOpaqueState refers to test_checkpoint\._Opaque, which an exact checkpoint "
+        r"never holds: .*an exact checkpoint of this env is refused",
+    ):
+        model.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "checkpoints", FREQ))
+    assert model.num_timesteps == 0 and not checkpoint_dirs(tmp_path / "checkpoints")
