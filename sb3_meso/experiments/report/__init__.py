@@ -51,7 +51,11 @@ The modules, one job each:
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # what __getattr__ loads, for type checkers and the layout tests' scan of the imports
+    from sb3_meso.experiments.report.build import CLAIMS_FILE, REPORT_FILE, SUMMARY_FILE, ReportError, write_report
+    from sb3_meso.experiments.report.cli import main
 
 # Loaded on first use (PEP 562), so that reading a report's data (``report.data``, the standard library only) does
 # not load pandas and matplotlib with the rest of the report
@@ -64,7 +68,7 @@ _EXPORTS = {
     "main": "cli",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = ["CLAIMS_FILE", "REPORT_FILE", "SUMMARY_FILE", "ReportError", "main", "write_report"]
 
 
 def __getattr__(name: str) -> Any:
