@@ -14,7 +14,7 @@ environments' own state (``learn`` resets them) or the values logged but not yet
 - every random generator training draws from: Python's, NumPy's global, torch's (CPU and CUDA), each space's and
   each environment's;
 - each environment's state, wrapper by wrapper (``TimeLimit``'s and ``Monitor``'s counters, a MuJoCo env's
-  ``MjData`` copied with ``mj_copyData``), and the ``VecEnv`` layers' (``VecNormalize``'s statistics);
+  ``MjData`` as its arrays, copied back into the env's own), and the ``VecEnv`` layers' (``VecNormalize``'s statistics);
 - the action noise (``learn`` would reset it) and the logger's values not yet written.
 
 A checkpoint is taken at the start of a rollout, after the previous rollout's gradient steps: the one moment at
@@ -27,12 +27,13 @@ format requires, the replay buffer's chain against its position, every file agai
 does not match, and refuses a folder with a symbolic link anywhere below it (:func:`refuse_links`).
 
 **Loading runs no code from the folder.** The hashes detect damage and mix-ups, not forgery: whoever can write the
-folder can re-hash it. So the pickles (``state.pkl``, each env layer's state in it, the model zip's serialized
-entries) are read by an unpickler that resolves only the globals an exact checkpoint holds
-(:data:`CHECKPOINT_GLOBALS`: NumPy arrays and generators, torch tensors, spaces, SB3's schedules, noises, buffer and
-policy classes) and refuses any other (a ``__reduce__`` payload, a lambda) with :class:`CheckpointError` before it is
-called; SB3's ``load`` is given every object of the zip as ``custom_objects``, so it unpickles nothing.
-``trust_code=True`` loads without the allowlist, running whatever the folder holds.
+folder can re-hash it. So a checkpoint holds no pickle. The run's state (generators, envs wrapper by wrapper, a
+MuJoCo env's ``MjData`` as its arrays, noise, logger, callbacks, and the model zip's entries that SB3 would pickle:
+spaces, schedules, classes, ``_last_obs``) is JSON with an ``.npz`` of plain arrays (:mod:`sb3_meso.state_format`),
+read with ``allow_pickle=False``; classes are named from fixed lists and rebuilt without calling their constructor;
+the model zip keeps SB3's parameters and optimizer states, which SB3 reads with ``weights_only=True``. A state the
+format cannot store (a wrapper holding another kind of object, a lambda schedule) is refused at the first checkpoint,
+naming it; a node it never writes, or a pickled zip entry, is refused at the resume before anything is resolved.
 
 **Stages of one run.** ``ExactCheckpointCallback(..., pause_at=N)`` pauses the run at the first rollout start at or
 after step ``N``: it writes a checkpoint there and raises :class:`TrainingPaused` out of ``learn``. The run keeps the
@@ -43,17 +44,16 @@ run that never paused.
 
 from __future__ import annotations
 
-import base64
 import contextlib
 import datetime
 import hashlib
 import io
 import json
 import os
-import pickle
 import random
 import re
 import shutil
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -70,13 +70,16 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from sb3_meso.common.numerics import INSTRUCTION_SET, SWITCHES, numerics
 from sb3_meso.common.persistence import saved_attributes
 from sb3_meso.files import TEMPORARY_SUFFIX, links_below, sync_folder, write_file
+from sb3_meso.state_format import MujocoState, StateFormatError, decode, encode
 
-CHECKPOINT_FORMAT = 3
+CHECKPOINT_FORMAT = 4
 MANIFEST_FILE = "manifest.json"
 MODEL_FILE = "model.zip"
-STATE_FILE = "state.pkl"
+# The run's state as JSON (sb3_meso.state_format), its arrays in an .npz read without pickle
+STATE_FILE = "state.json"
+ARRAYS_FILE = "arrays.npz"
 # The files every checkpoint holds besides its manifest, fixed by the format: a manifest that lists others is refused
-REQUIRED_FILES = (MODEL_FILE, STATE_FILE)
+REQUIRED_FILES = (MODEL_FILE, STATE_FILE, ARRAYS_FILE)
 CHUNKS_DIR = "replay_buffer"
 # A replay-buffer chunk's name: the step of the checkpoint that wrote it, and no path
 _CHUNK_NAME = re.compile(r"chunk_([0-9]{12})\.npz")
@@ -91,7 +94,7 @@ _PREFIX = "checkpoint_"
 _STAGING_SUFFIX = ".staging"
 
 # Layer attributes that are not state of the run: the inner layer (saved on its own), constants rebuilt by the
-# constructor (a VecEnvWrapper's class_attributes, whose mappingproxy does not pickle), and resources. Spaces are
+# constructor (a VecEnvWrapper's class_attributes, a mappingproxy), and resources. Spaces are
 # restored through their generators only, so that the objects shared between layers (and with the model) stay shared.
 _NOT_STATE = frozenset(
     {
@@ -270,20 +273,16 @@ def _env_layers(env: Any) -> list[Any]:
 
 def _layer_state(layer: Any) -> dict[str, Any]:
     """
-    An env layer's state: its attributes pickled, refused where the checkpoint could not be read back without
-    running code (an attribute of a class outside :data:`CHECKPOINT_GLOBALS`), so that a run is stopped at its first
-    checkpoint rather than resumed inexactly, or only with ``trust_code``, later.
+    An env layer's state: its attributes (the objects themselves, to be stored at once), refused where the format
+    cannot store them without pickle (:mod:`sb3_meso.state_format`), naming the wrapper, so that a run is stopped at
+    its first checkpoint rather than resumed inexactly later.
     """
     layer_name = type(layer).__qualname__
-    state = {key: value for key, value in vars(layer).items() if key not in _NOT_STATE}
+    attributes = {key: value for key, value in vars(layer).items() if key not in _NOT_STATE}
     spaces = {name: getattr(vars(layer)[name], "_np_random", None) for name in _SPACES if vars(layer).get(name) is not None}
-    try:
-        attributes = pickle.dumps(state)
-    except Exception as error:
-        raise CheckpointError(f"the state of {layer_name} cannot be saved ({type(error).__name__}: {error})") from error
-    # Read back as a resume reads it: what it refuses is refused now, naming the wrapper
-    _unpickle(attributes, f"the state of {layer_name}", _WRITE_HINT, trust_code=False)
-    return {"class": layer_name, "attributes": attributes, "space_generators": spaces}
+    state = {"class": layer_name, "attributes": attributes, "space_generators": spaces}
+    _encoded(state, {}, f"the state of {layer_name}")
+    return state
 
 
 def _set_layer_state(layer: Any, saved: dict[str, Any]) -> None:
@@ -291,21 +290,25 @@ def _set_layer_state(layer: Any, saved: dict[str, Any]) -> None:
         raise CheckpointError(f"the env to resume has a {type(layer).__qualname__} where the checkpoint has {saved['class']}")
     # A copy: the MuJoCo state is taken out of it
     attributes = dict(saved["attributes"])
-    mj_data = attributes.pop("data", None)
-    if mj_data is not None and type(mj_data).__module__.startswith("mujoco"):
-        import mujoco
-
+    mj_state = attributes.pop("data", None)
+    if isinstance(mj_state, MujocoState):
         # The simulator's state goes into the env's own MjData, which its model and renderer point to
-        mujoco.mj_copyData(layer.data, layer.model, mj_data)
-    elif mj_data is not None:
-        attributes["data"] = mj_data
+        try:
+            mj_state.copy_into(layer.data, layer.model)
+        except StateFormatError as error:
+            raise CheckpointError(f"the env to resume cannot take the checkpoint's simulator state: {error}") from error
+    elif mj_state is not None:
+        attributes["data"] = mj_state
     vars(layer).update(attributes)
     for name, generator in saved["space_generators"].items():
         vars(layer)[name]._np_random = generator
 
 
 def envs_state(env: VecEnv) -> dict[str, Any]:
-    """The state of a ``DummyVecEnv`` (and its VecEnv wrappers) and of each env in it, wrapper by wrapper."""
+    """
+    The state of a ``DummyVecEnv`` (and its VecEnv wrappers) and of each env in it, wrapper by wrapper: the live
+    objects, to be stored (:func:`~sb3_meso.state_format.encode`) before the env moves on.
+    """
     layers = _vec_layers(env)
     if not isinstance(layers[-1], DummyVecEnv):
         raise CheckpointError(
@@ -320,7 +323,7 @@ def envs_state(env: VecEnv) -> dict[str, Any]:
 def set_envs_state(env: VecEnv, saved: dict[str, Any]) -> None:
     """
     Put ``env``, built as the saved one, into the state :func:`envs_state` saved, as :func:`load_checkpoint` read it
-    (each layer's attributes unpickled).
+    back (:func:`~sb3_meso.state_format.decode`).
     """
     layers = _vec_layers(env)
     if len(layers) != len(saved["vec_layers"]) or len(getattr(layers[-1], "envs", [])) != len(saved["envs"]):
@@ -373,194 +376,109 @@ def _apply_buffer_chunk(buffer: ReplayBuffer, path: Path) -> None:
             array[rows] = chunk[name]
 
 
-# --- reading a checkpoint without running code from it ---------------------------------------------------------------
-
-# Every global that the pickles of an exact checkpoint refer to (state.pkl, each env layer's attributes in it, the
-# model zip's serialized entries), as (module, name): found by writing checkpoints of MeSO, MeSOTQC, MeSOCrossQ, SAC,
-# TD3, TQC, CrossQ and PPO on Pendulum-v1, InvertedPendulum-v5 and HalfCheetah-v5 (2 envs), with gSDE, both action
-# noises, VecNormalize, a zoo learning-rate schedule, ``activation_fn=nn.ReLU`` and PaperMetricsCallback's state,
-# and logging each lookup. Nothing else is resolved: unpickling calls what it resolves (a class with any arguments,
-# ``Monitor(env, filename)`` truncating a file), so the list names classes and functions one by one, never a module,
-# and holds no dotted name (protocol 4 resolves a name such as "os.system" attribute by attribute, from any module
-# that imports os).
-CHECKPOINT_GLOBALS: frozenset[tuple[str, str]] = frozenset(
-    {
-        # NumPy arrays, dtypes and scalars (NumPy 2 writes numpy._core, NumPy 1 numpy.core); a dtype kept as its
-        # scalar type (NormalActionNoise's float32)
-        ("numpy", "ndarray"),
-        ("numpy", "dtype"),
-        ("numpy", "float32"),
-        ("numpy", "float64"),
-        ("numpy._core.multiarray", "_reconstruct"),
-        ("numpy._core.multiarray", "scalar"),
-        ("numpy._core.numeric", "_frombuffer"),
-        ("numpy.core.multiarray", "_reconstruct"),
-        ("numpy.core.multiarray", "scalar"),
-        ("numpy.core.numeric", "_frombuffer"),
-        # NumPy generators (each env's and space's np_random: a Generator on a PCG64 and its SeedSequence)
-        ("numpy.random._pickle", "__generator_ctor"),
-        ("numpy.random._pickle", "__bit_generator_ctor"),
-        ("numpy.random._pcg64", "PCG64"),
-        ("numpy.random.bit_generator", "SeedSequence"),
-        ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
-        # torch tensors (torch's generator states are ByteTensors); torch's own storage loader runs a full unpickle,
-        # and is replaced by a weights-only one (_SUBSTITUTES)
-        ("torch._utils", "_rebuild_tensor_v2"),
-        ("torch.storage", "_load_from_bytes"),
-        # Containers: gymnasium's and torch's OrderedDicts, SB3's episode-info deques
-        ("collections", "OrderedDict"),
-        ("collections", "deque"),
-        # A MuJoCo env's simulator state (rebuilt by MjData's own __setstate__, then copied with mj_copyData)
-        ("mujoco._structs", "MjData"),
-        # Spaces (the model zip's observation and action spaces)
-        ("gymnasium.spaces.box", "Box"),
-        ("gymnasium.spaces.dict", "Dict"),
-        ("gymnasium.spaces.discrete", "Discrete"),
-        ("gymnasium.spaces.multi_binary", "MultiBinary"),
-        ("gymnasium.spaces.multi_discrete", "MultiDiscrete"),
-        # SB3's objects in the model zip and the state: action noise, schedules, train_freq, buffer classes, the
-        # statistics of VecNormalize
-        ("stable_baselines3.common.noise", "NormalActionNoise"),
-        ("stable_baselines3.common.noise", "OrnsteinUhlenbeckActionNoise"),
-        ("stable_baselines3.common.noise", "VectorizedActionNoise"),
-        ("stable_baselines3.common.utils", "ConstantSchedule"),
-        ("stable_baselines3.common.utils", "FloatSchedule"),
-        ("stable_baselines3.common.utils", "LinearSchedule"),
-        ("stable_baselines3.common.type_aliases", "TrainFreq"),
-        ("stable_baselines3.common.type_aliases", "TrainFrequencyUnit"),
-        ("stable_baselines3.common.buffers", "ReplayBuffer"),
-        ("stable_baselines3.common.buffers", "DictReplayBuffer"),
-        ("stable_baselines3.common.buffers", "NStepReplayBuffer"),
-        ("stable_baselines3.common.buffers", "RolloutBuffer"),
-        ("stable_baselines3.common.buffers", "DictRolloutBuffer"),
-        ("stable_baselines3.common.running_mean_std", "RunningMeanStd"),
-        # The zoo's learning-rate schedule (``lin_7.3e-4`` in a hyperparameter file)
-        ("rl_zoo3.utils", "SimpleLinearSchedule"),
-        # The policy classes of the algorithms with exact checkpoints (MlpPolicy, CnnPolicy, MultiInputPolicy)
-        ("sb3_meso.meso.policies", "MeSOPolicy"),
-        ("sb3_meso.meso.policies", "CnnPolicy"),
-        ("sb3_meso.meso.policies", "MultiInputPolicy"),
-        ("stable_baselines3.sac.policies", "SACPolicy"),
-        ("stable_baselines3.sac.policies", "CnnPolicy"),
-        ("stable_baselines3.sac.policies", "MultiInputPolicy"),
-        ("stable_baselines3.td3.policies", "TD3Policy"),
-        ("stable_baselines3.td3.policies", "CnnPolicy"),
-        ("stable_baselines3.td3.policies", "MultiInputPolicy"),
-        ("sb3_contrib.tqc.policies", "TQCPolicy"),
-        ("sb3_contrib.tqc.policies", "CnnPolicy"),
-        ("sb3_contrib.tqc.policies", "MultiInputPolicy"),
-        ("sb3_contrib.crossq.policies", "CrossQPolicy"),
-        ("stable_baselines3.common.policies", "ActorCriticPolicy"),
-        ("stable_baselines3.common.policies", "ActorCriticCnnPolicy"),
-        ("stable_baselines3.common.policies", "MultiInputActorCriticPolicy"),
-        # Activation functions of policy_kwargs (the hyperparameter files' ``activation_fn=nn.ReLU``)
-        ("torch.nn.modules.activation", "ReLU"),
-        ("torch.nn.modules.activation", "Tanh"),
-        ("torch.nn.modules.activation", "ELU"),
-        ("torch.nn.modules.activation", "LeakyReLU"),
-        ("torch.nn.modules.activation", "SiLU"),
-        ("torch.nn.modules.activation", "GELU"),
-    }
-)
-
-
-def _storage_weights_only(data: bytes) -> Any:
-    """
-    A torch storage pickled inside a checkpoint, read by torch's weights-only unpickler: what
-    ``torch.storage._load_from_bytes`` does, but for its ``weights_only=False``, which unpickles anything.
-    """
-    return th.load(io.BytesIO(data), weights_only=True)
-
-
-# The allowed globals that are not resolved as they are, but replaced by a safe equivalent
-_SUBSTITUTES = {("torch.storage", "_load_from_bytes"): _storage_weights_only}
-
-
-class _CheckpointUnpickler(pickle.Unpickler):
-    """
-    Unpickles a checkpoint's data and resolves only :data:`CHECKPOINT_GLOBALS` ("Restricting Globals" of Python's
-    :mod:`pickle` documentation): whatever else a pickle refers to is refused before it is resolved, so nothing it
-    names is called.
-
-    :param file: the pickle
-    :param source: what it is, for the refusal (``.../state.pkl``, an entry of the model zip)
-    :param hint: what the refusal says to do
-    """
-
-    def __init__(self, file: io.BufferedIOBase, source: str, hint: str):
-        super().__init__(file)
-        self.source = source
-        self.hint = hint
-
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) not in CHECKPOINT_GLOBALS:
-            if module.split(".")[0] == "cloudpickle":
-                what = f"holds code stored by value (cloudpickle's {module}.{name}: a lambda, a closure or a local class)"
-            else:
-                what = f"refers to {module}.{name}, which an exact checkpoint never holds"
-            raise CheckpointError(f"{self.source} {what}: loading it could run code, so nothing of it is called; {self.hint}")
-        return _SUBSTITUTES.get((module, name)) or super().find_class(module, name)
-
-
-def _unpickle(data: bytes, source: str, hint: str, trust_code: bool) -> Any:
-    """
-    ``data`` unpickled through :class:`_CheckpointUnpickler` (``trust_code``: by :func:`pickle.loads`, unrestricted).
-
-    :raise CheckpointError: it refers to a global outside :data:`CHECKPOINT_GLOBALS`
-    """
-    return pickle.loads(data) if trust_code else _CheckpointUnpickler(io.BytesIO(data), source, hint).load()
-
+# --- the state, stored without pickle ---------------------------------------------------------------------------
 
 _WRITE_HINT = (
-    "an exact checkpoint of this env is refused (a resume could not read it without running code); checkpoint a "
-    "run whose wrappers hold arrays, numbers and the other objects of sb3_meso.checkpoint.CHECKPOINT_GLOBALS"
+    "an exact checkpoint stores arrays, numbers, generators and the plain objects of sb3_meso.state_format (no "
+    "pickle, so that a resume runs no code from the folder): checkpoint a run whose envs, wrappers, schedules and "
+    "noise hold only those"
 )
-_TRUST_HINT = (
-    "pass trust_code=True only if you trust everyone who can write the folder (it then runs whatever the folder holds)"
-)
-# The keys of an env layer's saved state (_layer_state), whose attributes are a pickle of their own
-_LAYER_KEYS = frozenset({"class", "attributes", "space_generators"})
+# A model zip's entry that SB3 would pickle, as an exact checkpoint writes it: the value is in STATE_FILE, or (code
+# of the user's, such as a lambda schedule) it is not stored and the load is given it (``custom_objects``)
+_IN_STATE = ":in_checkpoint_state:"
+_GIVEN_AT_LOAD = ":given_at_load:"
 
 
-def _read_state(path: Path, trust_code: bool) -> dict[str, Any]:
+def _encoded(value: Any, arrays: dict[str, np.ndarray], where: str) -> Any:
+    """:func:`~sb3_meso.state_format.encode`, its refusal a :class:`CheckpointError` that says what to do."""
+    try:
+        return encode(value, arrays, where)
+    except StateFormatError as error:
+        raise CheckpointError(f"{error}; {_WRITE_HINT}") from error
+
+
+def _model_zip(model: BaseAlgorithm) -> tuple[bytes, dict[str, Any]]:
     """
-    ``state.pkl``, and each env layer's attributes in it (a pickle of their own, :func:`_layer_state`), unpickled:
-    all of it is read, and refused if it must be, before any of it is used.
+    SB3's ``save`` of ``model``, with each entry it pickles (cloudpickle: spaces, schedules, classes, ``_last_obs``)
+    taken out of the zip: the entry says that it is in the checkpoint's state, which stores it without pickle, or,
+    where the format cannot store it (a lambda or closure schedule, a class of the user's), that the load must be
+    given it, as SB3's ``custom_objects``.
+
+    :return: the zip, and the entries for the state, by name
     """
-    source = str(path)
+    saved = io.BytesIO()
+    model.save(saved)
+    objects = {}
+    with zipfile.ZipFile(saved) as source:
+        data = json.loads(source.read("data"))
+        for key, item in data.items():
+            if isinstance(item, dict) and ":serialized:" in item:
+                try:
+                    encode(model.__dict__[key], {}, f"the model's {key!r}")
+                except StateFormatError as error:
+                    data[key] = {_GIVEN_AT_LOAD: str(error)}
+                else:
+                    objects[key], data[key] = model.__dict__[key], {_IN_STATE: STATE_FILE}
+        content = io.BytesIO()
+        with zipfile.ZipFile(content, "w", compression=zipfile.ZIP_DEFLATED) as target:
+            for info in source.infolist():
+                target.writestr(info, json.dumps(data, indent=4) if info.filename == "data" else source.read(info))
+    return content.getvalue(), objects
 
-    def layers_read(value: Any) -> Any:
-        if isinstance(value, dict) and value.keys() == _LAYER_KEYS and isinstance(value["attributes"], bytes):
-            attributes = _unpickle(value["attributes"], f"{source} ({value['class']}'s state)", _TRUST_HINT, trust_code)
-            return {**value, "attributes": attributes}
-        if isinstance(value, dict):
-            return {key: layers_read(item) for key, item in value.items()}
-        if isinstance(value, list):
-            return [layers_read(item) for item in value]
-        return value
 
-    return layers_read(_unpickle(path.read_bytes(), source, _TRUST_HINT, trust_code))
-
-
-def _model_objects(path: Path, given: dict[str, Any]) -> dict[str, Any]:
+def _read_state(checkpoint: Path) -> dict[str, Any]:
     """
-    The model zip's serialized entries (SB3 cloudpickles them into its ``data`` JSON), unpickled through
-    :class:`_CheckpointUnpickler`, with the objects ``given`` for the entries it holds (not read): passed to SB3's
-    ``load`` as ``custom_objects``, so that it unpickles nothing.
+    The checkpoint's state (:data:`STATE_FILE` with its :data:`ARRAYS_FILE`), read without pickle: all of it is read,
+    and refused if it holds what the format never writes, before any of it is used.
+    """
+    path = checkpoint / STATE_FILE
+    try:
+        node = json.loads(path.read_bytes())["state"]
+        with np.load(checkpoint / ARRAYS_FILE, allow_pickle=False) as stored:
+            arrays = {name: stored[name] for name in stored.files}
+        return decode(node, arrays)
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as error:
+        raise CheckpointError(
+            f"{path} is not a state this format writes ({error}): nothing of it is used, and nothing it names was "
+            "resolved or called"
+        ) from error
+
+
+def _model_objects(path: Path, stored: dict[str, Any], given: dict[str, Any]) -> dict[str, Any]:
+    """
+    The model zip's entries that SB3 would unpickle, from the checkpoint's state (``stored``) and the objects
+    ``given``: passed to SB3's ``load`` as ``custom_objects``, so that it unpickles nothing.
 
     :param path: the model zip
-    :param given: the caller's ``custom_objects``
+    :param stored: the checkpoint state's ``model_objects``
+    :param given: the caller's ``custom_objects`` (they replace the stored entries they name)
+    :raise CheckpointError: the zip holds a pickled entry (this format never writes one), its entries and the state's
+        disagree, or an entry the checkpoint could not store is not given
     """
-    objects = dict(given)
+    in_state, to_give = set(), {}
     for key, item in saved_attributes(path).items():
-        if key not in given and isinstance(item, dict) and ":serialized:" in item:
-            hint = (
-                f"if it is yours (a lambda or closure schedule, say), pass it to the load as custom_objects={{{key!r}: "
-                "...} (SB3 keeps a learning-rate schedule twice: pass it as 'learning_rate' and as 'lr_schedule'), "
-                f"or {_TRUST_HINT}"
+        if isinstance(item, dict) and ":serialized:" in item:
+            raise CheckpointError(
+                f"{path}'s entry {key!r:.60} is pickled (SB3's cloudpickle), which an exact checkpoint never holds: "
+                "it is not read (loading it could run code)"
             )
-            objects[key] = _unpickle(base64.b64decode(item[":serialized:"]), f"{path}'s entry {key!r}", hint, False)
-    return objects
+        if isinstance(item, dict) and _IN_STATE in item:
+            in_state.add(key)
+        elif isinstance(item, dict) and _GIVEN_AT_LOAD in item:
+            to_give[key] = item[_GIVEN_AT_LOAD]
+    if in_state != set(stored):
+        raise CheckpointError(
+            f"{path} is damaged: its entries kept in the state ({sorted(in_state)}) are not the state's ({sorted(stored)})"
+        )
+    missing = {key: why for key, why in to_give.items() if key not in given}
+    if missing:
+        keys = ", ".join(f"{key!r}: ..." for key in missing)
+        raise CheckpointError(
+            f"{path} does not store {sorted(missing)} ({'; '.join(missing.values())}): give them as they were in the "
+            f"run, custom_objects={{{keys}}} (SB3 keeps a learning-rate schedule twice, as 'learning_rate' and "
+            "'lr_schedule')"
+        )
+    return {**stored, **given}
 
 
 # --- checkpoints --------------------------------------------------------------------------------------------------
@@ -859,6 +777,26 @@ class ExactCheckpointCallback(BaseCallback):
 
     def _save(self) -> Path:
         model = self.model
+        # The state first: what the format cannot store stops the checkpoint before anything of it is written
+        model_zip, model_objects = _model_zip(model)
+        logger = model.logger
+        state = {
+            "rng": _rng_states(),
+            "envs": envs_state(model.get_env()),
+            "action_noise": model.action_noise,
+            "rng_before_draw": getattr(getattr(_noise_owner(model), "action_dist", None), "rng_before_draw", None),
+            "callbacks": [callback.checkpoint_state() for callback in self.callbacks_with_state],
+            "logger": {
+                "values": dict(logger.name_to_value),
+                "counts": dict(logger.name_to_count),
+                "excluded": dict(logger.name_to_excluded),
+            },
+            "model_objects": model_objects,
+        }
+        arrays: dict[str, np.ndarray] = {}
+        state_data = json.dumps({"state": _encoded(state, arrays, "the checkpoint's state")}).encode()
+        arrays_data = io.BytesIO()
+        np.savez(arrays_data, **arrays)
         self.save_path.mkdir(parents=True, exist_ok=True)
         chunks_dir = self.save_path / CHUNKS_DIR
         chunks_dir.mkdir(exist_ok=True)
@@ -874,23 +812,9 @@ class ExactCheckpointCallback(BaseCallback):
         final = self.save_path / f"{_PREFIX}{model.num_timesteps}"
         staging = final.with_name(final.name + _STAGING_SUFFIX)
         staging.mkdir()
-        model.save(staging / MODEL_FILE)
-        with open(staging / MODEL_FILE, "rb+") as file:
-            os.fsync(file.fileno())
-        logger = model.logger
-        state = {
-            "rng": _rng_states(),
-            "envs": envs_state(model.get_env()),
-            "action_noise": model.action_noise,
-            "rng_before_draw": getattr(getattr(_noise_owner(model), "action_dist", None), "rng_before_draw", None),
-            "callbacks": [callback.checkpoint_state() for callback in self.callbacks_with_state],
-            "logger": {
-                "values": dict(logger.name_to_value),
-                "counts": dict(logger.name_to_count),
-                "excluded": dict(logger.name_to_excluded),
-            },
-        }
-        write_file(staging / STATE_FILE, pickle.dumps(state))
+        write_file(staging / MODEL_FILE, model_zip)
+        write_file(staging / STATE_FILE, state_data)
+        write_file(staging / ARRAYS_FILE, arrays_data.getvalue())
         manifest = {
             "format": CHECKPOINT_FORMAT,
             "num_timesteps": model.num_timesteps,
@@ -960,7 +884,6 @@ def load_checkpoint(
     env: VecEnv,
     allow_version_change: bool = False,
     callbacks_with_state: Sequence[BaseCallback] = (),
-    trust_code: bool = False,
     **load_kwargs: Any,
 ) -> tuple[BaseAlgorithm, ExactCheckpointCallback]:
     """
@@ -978,16 +901,13 @@ def load_checkpoint(
         exact
     :param callbacks_with_state: fresh instances of the callbacks the run checkpointed the state of, in the same
         order (see :class:`ExactCheckpointCallback`); they continue from it
-    :param trust_code: unpickle the checkpoint as it is, without the allowlist (:data:`CHECKPOINT_GLOBALS`): this
-        runs whatever code the folder holds, so only for a folder that no one but you can write (a lambda or closure
-        schedule of your own is better passed in ``custom_objects``)
     :param load_kwargs: passed to ``algorithm_class.load``; a ``custom_objects`` there replaces the model zip's
         entries it names (they are not read), and the checkpoint's own objects fill the others
     :return: the model, and the checkpoint callback to pass to ``learn`` (it continues the same checkpoint chain, at
         the run's ``checkpoint_freq`` unless it is set anew)
-    :raise CheckpointError: no usable checkpoint, one of another run or version, or one whose pickles refer to a
-        global outside :data:`CHECKPOINT_GLOBALS` (a ``__reduce__`` payload, a lambda): it is refused before anything
-        of it is called
+    :raise CheckpointError: no usable checkpoint, one of another run or version, or one that holds what the format
+        never writes (a pickle, a class outside :mod:`sb3_meso.state_format`'s lists): it is refused before anything
+        of it is resolved or called
     """
     refuse_links(save_path)
     checkpoint = _latest_checkpoint(save_path)
@@ -1006,11 +926,11 @@ def load_checkpoint(
             f"{checkpoint} was written by other code or library versions ({changed}: checkpoint's, this process's); "
             "pass allow_version_change=True to resume anyway (the run then records that it was not exact)"
         )
-    # Every pickle of the checkpoint is read before any of it is used; the model zip's by this module, so that SB3's
-    # load, given them all as custom_objects, unpickles nothing (its .pth files it reads with weights_only=True)
-    state = _read_state(checkpoint / STATE_FILE, trust_code)
-    if not trust_code:
-        load_kwargs["custom_objects"] = _model_objects(checkpoint / MODEL_FILE, load_kwargs.get("custom_objects") or {})
+    # The whole state is read before any of it is used, the model zip's objects with it, so that SB3's load, given
+    # them as custom_objects, unpickles nothing (its .pth files it reads with weights_only=True)
+    state = _read_state(checkpoint)
+    custom_objects = load_kwargs.get("custom_objects") or {}
+    load_kwargs["custom_objects"] = _model_objects(checkpoint / MODEL_FILE, state["model_objects"], custom_objects)
     # force_reset=False: the run goes on from its last observation, as uninterrupted (SB3's default resets the env)
     model = algorithm_class.load(checkpoint / MODEL_FILE, env=env, force_reset=False, **load_kwargs)
     switched, moved = _numerics_changes(identity["numerics"], model)
@@ -1097,7 +1017,6 @@ def resume(
     allow_version_change: bool = False,
     learn_kwargs: dict[str, Any] | None = None,
     pause_at: int | None = None,
-    trust_code: bool = False,
     **load_kwargs: Any,
 ) -> BaseAlgorithm:
     """
@@ -1114,9 +1033,7 @@ def resume(
     """
     others = callback if isinstance(callback, list) else [] if callback is None else [callback]
     stateful = [other for other in others if hasattr(other, "restore_checkpoint_state")]
-    model, checkpoints = load_checkpoint(
-        save_path, algorithm_class, env, allow_version_change, stateful, trust_code, **load_kwargs
-    )
+    model, checkpoints = load_checkpoint(save_path, algorithm_class, env, allow_version_change, stateful, **load_kwargs)
     if checkpoint_freq is not None:
         checkpoints.checkpoint_freq = checkpoint_freq
     checkpoints.pause_at = pause_at

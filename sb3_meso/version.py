@@ -5,14 +5,15 @@ from pathlib import Path
 __version__ = "0.1.0"
 
 # The package's modules that decide a number a run computes: the algorithms and their losses, the paper's measures,
-# the exact checkpoints a run resumes from, the zoo plumbing that builds a run and reads its spec, and the runner
-# that trains it. A folder (ending in "/") stands for every module below it. Everything else (the report and its
+# the exact checkpoints a run resumes from and their format, the zoo plumbing that builds a run and reads its spec,
+# and the runner that trains it. A folder (ending in "/") stands for every module below it. Everything else (the report and its
 # statistics, the grid's planning and scheduling, the results store, the command line, the names of the results
 # files) only reads, presents, schedules or stores results: editing it changes no number, so runs written before and
 # after the edit still pool, and checkpoints still resume.
 TRAINING_CODE = (
     "callbacks.py",
     "checkpoint.py",
+    "state_format.py",
     "train.py",
     "zoo.py",
     "common/",

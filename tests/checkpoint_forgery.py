@@ -9,7 +9,9 @@ import pickle
 import zipfile
 from pathlib import Path
 
-from sb3_meso.checkpoint import MANIFEST_FILE, MANIFESTS_FILE, MODEL_FILE, checkpoint_dirs
+import numpy as np
+
+from sb3_meso.checkpoint import ARRAYS_FILE, MANIFEST_FILE, MANIFESTS_FILE, MODEL_FILE, STATE_FILE, checkpoint_dirs
 
 
 class Payload:
@@ -20,6 +22,19 @@ class Payload:
 
     def __reduce__(self):
         return os.system, (f"touch '{self.marker}'",)
+
+
+def payload_node(marker: Path, name: str = "posix:system") -> dict:
+    """
+    A node of the state's JSON that, were the class it names resolved and called (as a named tuple's is, with its
+    fields), would create the file ``marker`` through ``os.system``.
+    """
+    return {"named_tuple": name, "fields": {"tuple": [f"touch '{marker}'"]}}
+
+
+def entry(node: dict, key: str) -> list:
+    """The ``[key, value]`` pair of a dict node of the state's JSON (its value can be replaced in place)."""
+    return next(pair for pair in node["dict"] if pair[0] == key)
 
 
 def edit_manifest(save_path: Path, edit, rehash: bool) -> None:
@@ -45,11 +60,22 @@ def replace_file(save_path: Path, name: str, data: bytes) -> None:
 
 
 def plant_in_state(save_path: Path, plant) -> None:
-    """``plant(state)`` edits the latest checkpoint's state.pkl (unpickled here, by the test), rehashed to match."""
-    state_path = checkpoint_dirs(save_path)[-1] / "state.pkl"
-    state = pickle.loads(state_path.read_bytes())
-    plant(state)
-    replace_file(save_path, "state.pkl", pickle.dumps(state))
+    """``plant(node)`` edits the JSON of the latest checkpoint's state (its top node), rehashed to match."""
+    state_path = checkpoint_dirs(save_path)[-1] / STATE_FILE
+    state = json.loads(state_path.read_text())
+    plant(state["state"])
+    replace_file(save_path, STATE_FILE, json.dumps(state).encode())
+
+
+def plant_in_arrays(save_path: Path, value) -> None:
+    """Replace the first array of the latest checkpoint's arrays file by an object array holding ``value``."""
+    arrays_path = checkpoint_dirs(save_path)[-1] / ARRAYS_FILE
+    with np.load(arrays_path) as stored:
+        arrays = {name: stored[name] for name in stored.files}
+    arrays["a0"] = np.array([value], dtype=object)
+    content = io.BytesIO()
+    np.savez(content, **arrays)
+    replace_file(save_path, ARRAYS_FILE, content.getvalue())
 
 
 def plant_in_model_zip(save_path: Path, key: str, value) -> None:

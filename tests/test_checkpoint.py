@@ -3,12 +3,14 @@
 import copy
 import errno
 import hashlib
+import io
 import json
 import pickle
 import shutil
 import signal
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import cloudpickle
@@ -17,7 +19,15 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch as th
-from checkpoint_forgery import Payload, edit_manifest, plant_in_model_zip, plant_in_state, replace_file
+from checkpoint_forgery import (
+    Payload,
+    edit_manifest,
+    entry,
+    payload_node,
+    plant_in_arrays,
+    plant_in_model_zip,
+    plant_in_state,
+)
 from conftest import RecordingLogger
 from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import PPO, SAC, TD3
@@ -37,6 +47,7 @@ from sb3_meso.checkpoint import (
     load_checkpoint,
     resume,
 )
+from sb3_meso.state_format import decode, encode
 
 OFF_POLICY = dict(learning_starts=50, batch_size=32, policy_kwargs=dict(net_arch=[16, 16]), seed=0)
 CASES = {
@@ -107,9 +118,9 @@ def interrupted(case: str, env_id: str, tmp_path, crashes: list[int], total: int
     # Each resume is recorded, with the steps the stopped attempt had run past its checkpoint (to 100 steps)
     # (off-policy: a checkpoint every FREQ steps; PPO: at the first rollout boundary after each multiple of FREQ)
     rollout = getattr(model, "n_steps", 1)
-    for entry, crash in zip(checkpoints.resumes, crashes, strict=True):
-        assert crash - FREQ - rollout < entry["from_step"] <= crash
-        assert entry["steps_run_again"] == max(0, 100 * (crash // 100) - entry["from_step"])
+    for record, crash in zip(checkpoints.resumes, crashes, strict=True):
+        assert crash - FREQ - rollout < record["from_step"] <= crash
+        assert record["steps_run_again"] == max(0, 100 * (crash // 100) - record["from_step"])
     assert all(entry["exact"] for entry in checkpoints.resumes)
     return model, logged
 
@@ -245,7 +256,7 @@ def damage(path):
     path.write_bytes(bytes(data))
 
 
-@pytest.mark.parametrize("target", ["model.zip", "state.pkl", "manifest.json", "chunk"])
+@pytest.mark.parametrize("target", ["model.zip", "state.json", "arrays.npz", "manifest.json", "chunk"])
 def test_a_damaged_checkpoint_is_refused(tmp_path, target):
     model = new_model("meso", "Pendulum-v1")
     model.learn(200, callback=ExactCheckpointCallback(tmp_path / "run", FREQ))
@@ -466,8 +477,14 @@ TAMPERING = {
     "pos 500 to 400": (set_pos, r"recorded at position 400 \(full: False\), its chunks add up to position 500"),
     "full true": (set_full, r"\(full: True\), its chunks add up to position 500 \(full: False\)"),
     "a chunk dropped with its file": (drop_a_chunk, r"holds 101 rows, not the 201 of the 200 steps since the chunk before it"),
-    "state.pkl left out": (leave_out("state.pkl"), r"lists the files \['model.zip'\].*missing: \['state.pkl'\]"),
-    "model.zip left out": (leave_out("model.zip"), r"lists the files \['state.pkl'\].*missing: \['model.zip'\]"),
+    "state.json left out": (
+        leave_out("state.json"),
+        r"lists the files \['arrays.npz', 'model.zip'\].*missing: \['state.json'\]",
+    ),
+    "model.zip left out": (
+        leave_out("model.zip"),
+        r"lists the files \['arrays.npz', 'state.json'\].*missing: \['model.zip'\]",
+    ),
     "chunk ../../x.npz": (chunk_outside, r"a chunk is named '../../x.npz', not chunk_<step>.npz"),
 }
 
@@ -542,7 +559,7 @@ def test_a_checkpoint_that_becomes_a_link_is_refused_as_a_link_not_as_a_failed_w
         new_model("meso", "Pendulum-v1").learn(TOTAL, callback=[ExactCheckpointCallback(save_path, FREQ), plant])
     assert "run/checkpoint_0 is a symbolic link" in str(refusal.value)
     assert "could not write the checkpoint" not in str(refusal.value)
-    assert sorted(path.name for path in outside.iterdir()) == ["manifest.json", "model.zip", "state.pkl"]
+    assert sorted(path.name for path in outside.iterdir()) == ["arrays.npz", "manifest.json", "model.zip", "state.json"]
     assert (save_path / "checkpoint_0").is_symlink() and not (save_path / "checkpoint_100").exists()
 
 
@@ -559,64 +576,75 @@ def test_a_link_planted_at_reached_during_a_run_is_not_written_through(tmp_path)
 
 
 def plant_in_a_wrapper(marker):
-    """The payload among the attributes of the env's Monitor (a pickle of their own inside state.pkl)."""
+    """The payload among the attributes of the env's Monitor."""
 
     def plant(state):
-        monitor = state["envs"]["envs"][0][0]
-        assert monitor["class"] == "Monitor"
-        monitor["attributes"] = pickle.dumps({**pickle.loads(monitor["attributes"]), "planted": Payload(marker)})
+        monitor = entry(state, "envs")[1]["dict"][1][1]["list"][0]["list"][0]
+        assert entry(monitor, "class")[1] == "Monitor"
+        entry(monitor, "attributes")[1]["dict"].append(["planted", payload_node(marker)])
 
     return plant
 
 
+def plant_at(key, name="posix:system"):
+    return lambda marker: lambda state: entry(state, key).__setitem__(1, payload_node(marker, name))
+
+
 PLANTED = {
-    "state.pkl": (
-        lambda marker: lambda state: state["logger"]["values"].update(planted=Payload(marker)),
-        r"checkpoint_500/state.pkl refers to posix.system",
-    ),
-    "a wrapper's state in state.pkl": (
-        plant_in_a_wrapper,
-        r"checkpoint_500/state.pkl \(Monitor's state\) refers to posix.system",
+    "state.json": (plant_at("action_noise"), r"checkpoint_500/state.json .*names the named tuple 'posix:system'"),
+    "a wrapper's state in state.json": (plant_in_a_wrapper, r"checkpoint_500/state.json .*'posix:system'"),
+    # ``os.system`` through a module that imports os, as pickle's protocol 4 would resolve the dotted name
+    "a dotted name through a listed module": (
+        plant_at("rng", "stable_baselines3.common.utils:os.system"),
+        r"names the named tuple 'stable_baselines3.common.utils:os.system', which this format never stores",
     ),
 }
 
 
 @pytest.mark.parametrize("where", list(PLANTED))
 def test_a_payload_planted_in_the_state_is_refused_and_not_run(killed_run, tmp_path, where):
-    """A ``__reduce__`` payload, with every hash made to match: refused by name before it is called."""
+    """A node that would run a command were its class resolved, every hash made to match: refused, never resolved."""
     marker = tmp_path / "outside" / "ran"
     plant, message = PLANTED[where]
     plant_in_state(killed_run, plant(marker))
-    with pytest.raises(CheckpointError, match=rf"{message}, which an exact checkpoint never holds: loading it could run"):
-        load_checkpoint(killed_run, MeSO, new_env("Pendulum-v1"))
+    with pytest.raises(CheckpointError, match=rf"{message}.*nothing it names was resolved or called"):
+        resume(killed_run, MeSO, new_env("Pendulum-v1"))
+    assert not marker.exists()
+
+
+def test_a_pickle_planted_in_the_arrays_is_refused_and_not_run(killed_run, tmp_path):
+    marker = tmp_path / "outside" / "ran"
+    plant_in_arrays(killed_run, Payload(marker))
+    with pytest.raises(CheckpointError, match=r"state.json is not a state this format writes \(Object arrays cannot"):
+        resume(killed_run, MeSO, new_env("Pendulum-v1"))
     assert not marker.exists()
 
 
 def test_a_payload_planted_in_the_model_zip_is_refused_and_not_run(killed_run, tmp_path):
     marker = tmp_path / "outside" / "ran"
     plant_in_model_zip(killed_run, "lr_schedule", Payload(marker))
-    with pytest.raises(CheckpointError, match=r"model.zip's entry 'lr_schedule' refers to posix.system, which an exact"):
-        load_checkpoint(killed_run, MeSO, new_env("Pendulum-v1"))
+    with pytest.raises(CheckpointError, match=r"model.zip's entry 'lr_schedule' is pickled \(SB3's cloudpickle\), which"):
+        resume(killed_run, MeSO, new_env("Pendulum-v1"))
     assert not marker.exists()
 
 
-def test_a_global_named_through_an_allowed_module_is_refused(killed_run, tmp_path):
-    """Protocol 4 resolves a dotted name as attributes: ``os.system`` of a module that imports os."""
-
-    def text(value: str) -> bytes:
-        return b"\x8c" + bytes([len(value)]) + value.encode()
-
-    marker = tmp_path / "outside" / "ran"
-    # PROTO 4, STACK_GLOBAL("stable_baselines3.common.utils", "os.system"), ("touch marker",), REDUCE, STOP
-    dotted = b"\x80\x04" + text("stable_baselines3.common.utils") + text("os.system") + b"\x93"
-    replace_file(killed_run, "state.pkl", dotted + text(f"touch '{marker}'") + b"\x85R.")
-    with pytest.raises(CheckpointError, match=r"refers to stable_baselines3.common.utils.os.system, which an exact"):
-        load_checkpoint(killed_run, MeSO, new_env("Pendulum-v1"))
-    assert not marker.exists()
+def test_no_file_of_a_checkpoint_is_a_pickle(killed_run):
+    """The state is JSON, its arrays plain; the model zip holds JSON and the tensors torch reads weights-only."""
+    checkpoint = checkpoint_dirs(killed_run)[-1]
+    assert sorted(path.name for path in checkpoint.iterdir()) == ["arrays.npz", "manifest.json", "model.zip", "state.json"]
+    json.loads((checkpoint / "state.json").read_text())
+    with np.load(checkpoint / "arrays.npz", allow_pickle=False) as arrays:
+        assert all(not arrays[name].dtype.hasobject for name in arrays.files)
+    with zipfile.ZipFile(checkpoint / "model.zip") as archive:
+        data = json.loads(archive.read("data"))
+        assert not [key for key, item in data.items() if isinstance(item, dict) and ":serialized:" in item]
+        for name in archive.namelist():
+            if name.endswith(".pth"):
+                th.load(io.BytesIO(archive.read(name)), weights_only=True)
 
 
 def closure_schedule(initial: float):
-    """A learning-rate schedule that cloudpickle stores by value (a closure: its code goes into the model zip)."""
+    """A learning-rate schedule that is code (a closure), which no checkpoint stores."""
 
     def schedule(progress_remaining: float) -> float:
         return initial * progress_remaining
@@ -624,24 +652,24 @@ def closure_schedule(initial: float):
     return schedule
 
 
-def test_a_closure_schedule_is_refused_then_resumes_given_or_trusted(tmp_path):
+def test_a_closure_schedule_is_not_stored_and_resumes_given(tmp_path):
     schedule = closure_schedule(1e-3)
     full = uninterrupted("meso", "Pendulum-v1", tmp_path, learning_rate=schedule)
     model = new_model("meso", "Pendulum-v1", learning_rate=schedule)
     with pytest.raises(KeyboardInterrupt):
         model.learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
-    shutil.copytree(tmp_path / "run", tmp_path / "trusted")
-    with pytest.raises(CheckpointError, match=r"model.zip's entry '(learning_rate|lr_schedule)' holds code stored by value"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"model.zip does not store \['learning_rate', 'lr_schedule'\] \(the model's 'learning_rate' is a "
+        r"builtins:function, .*custom_objects=\{'learning_rate': \.\.\., 'lr_schedule': \.\.\.\}",
+    ):
         load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"))
-    with pytest.raises(CheckpointError, match=r"entry 'lr_schedule' holds code.*custom_objects=\{'lr_schedule': \.\.\.\}"):
-        load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"), custom_objects={"learning_rate": schedule})
     given = dict(learning_rate=schedule, lr_schedule=schedule)
     assert_same_run(full, resume(tmp_path / "run", MeSO, new_env("Pendulum-v1"), custom_objects=given))
-    assert_same_run(full, resume(tmp_path / "trusted", MeSO, new_env("Pendulum-v1"), trust_code=True))
 
 
-def test_the_zoo_s_schedule_and_activation_resume_without_trust_and_without_cloudpickle(tmp_path, monkeypatch):
-    """``lin_7.3e-4`` and ``activation_fn=nn.ReLU`` in a hyperparameter file: classes, allowed; SB3 unpickles nothing."""
+def test_the_zoo_s_schedule_and_activation_resume_without_any_unpickling(tmp_path, monkeypatch):
+    """``lin_7.3e-4`` and ``activation_fn=nn.ReLU`` in a hyperparameter file: listed classes; nothing is unpickled."""
     from rl_zoo3.utils import linear_schedule
 
     def zoo_model():
@@ -652,15 +680,35 @@ def test_the_zoo_s_schedule_and_activation_resume_without_trust_and_without_clou
     with pytest.raises(KeyboardInterrupt):
         zoo_model().learn(TOTAL, callback=[ExactCheckpointCallback(tmp_path / "run", FREQ), Crash(250)])
 
-    def no_cloudpickle(data):
-        raise AssertionError("SB3 unpickled an entry of the model zip")
+    def no_unpickling(*args, **kwargs):
+        raise AssertionError("a resume unpickled something")
 
-    monkeypatch.setattr(cloudpickle, "loads", no_cloudpickle)
+    for module, name in [(cloudpickle, "loads"), (pickle, "loads"), (pickle, "load"), (pickle, "Unpickler")]:
+        monkeypatch.setattr(module, name, no_unpickling)
     assert_same_run(full, resume(tmp_path / "run", SAC, new_env("Pendulum-v1")))
 
 
+def test_humanoid_s_simulator_state_is_restored_whole(tmp_path):
+    """
+    A MuJoCo env with contacts and a reward read from the simulator before its step (Humanoid's centre of mass):
+    stored and read back into a fresh env, the next steps give the same observations and rewards bit for bit.
+    """
+    env, fresh = (make_vec_env("Humanoid-v5", n_envs=1, seed=0) for _ in range(2))
+    env.reset()
+    fresh.reset()
+    actions = np.random.default_rng(0).uniform(-0.4, 0.4, size=(40, 1, env.action_space.shape[0])).astype(np.float32)
+    for action in actions[:20]:
+        env.step(action)
+    arrays = {}
+    node = json.loads(json.dumps(encode(checkpoint_module.envs_state(env), arrays, "the envs")))
+    checkpoint_module.set_envs_state(fresh, decode(node, arrays))
+    for action in actions[20:]:
+        (obs, reward, *_), (fresh_obs, fresh_reward, *_) = env.step(action), fresh.step(action)
+        assert obs.tobytes() == fresh_obs.tobytes() and reward.tobytes() == fresh_reward.tobytes()
+
+
 class _Opaque:
-    """A class no checkpoint may construct (outside CHECKPOINT_GLOBALS)."""
+    """A class the checkpoint format does not store (outside sb3_meso.state_format's lists)."""
 
 
 class _WrapperWithOpaqueState(gym.Wrapper):
@@ -669,14 +717,14 @@ class _WrapperWithOpaqueState(gym.Wrapper):
         self.opaque = _Opaque()
 
 
-def test_an_env_whose_state_a_resume_could_not_read_is_refused_at_the_first_checkpoint(tmp_path):
-    """Refused when the run starts, naming the wrapper, rather than written and refused (or trusted) at the resume."""
+def test_an_env_whose_state_the_format_cannot_store_is_refused_at_the_first_checkpoint(tmp_path):
+    """Refused when the run starts, naming the wrapper and its attribute, rather than pickled or resumed inexactly."""
     env = make_vec_env("Pendulum-v1", n_envs=1, seed=0, wrapper_class=_WrapperWithOpaqueState)
     model = MeSO("MlpPolicy", env, compile_update=False, **OFF_POLICY)
     with pytest.raises(
         CheckpointError,
-        match=r"the state of _WrapperWithOpaqueState refers to test_checkpoint\._Opaque, which an exact checkpoint "
-        r"never holds: .*an exact checkpoint of this env is refused",
+        match=r"the state of _WrapperWithOpaqueState\['attributes'\]\['opaque'\] is a test_checkpoint:_Opaque, which "
+        r"this format does not store \(it stores no code\); an exact checkpoint stores arrays",
     ):
         model.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "checkpoints", FREQ))
     assert model.num_timesteps == 0 and not checkpoint_dirs(tmp_path / "checkpoints")

@@ -9,7 +9,7 @@ import time
 
 import pandas as pd
 import pytest
-from checkpoint_forgery import Payload, plant_in_state
+from checkpoint_forgery import entry, payload_node, plant_in_state
 from compare_faults import KILL_ENV_VAR
 
 from sb3_meso.callbacks import ACTION_DIFFS_FILE, EVALUATIONS_FILE
@@ -131,7 +131,7 @@ def test_a_damaged_checkpoint_is_refused_and_the_run_starts_over(tmp_path, monke
     compare.main(grid_args(results))
     info = json.loads((results / RUN / RUN_FILE).read_text())
     assert info["status"] == "ok" and "resumed" not in info
-    assert "checkpoint_200 is damaged: state.pkl" in info["checkpoint_refused"]
+    assert "checkpoint_200 is damaged: state.json" in info["checkpoint_refused"]
     assert "not resuming" in (results / RUN / LOG_FILE).read_text()
     full = tmp_path / "uninterrupted" / RUN
     pd.testing.assert_frame_equal(evaluations(results / RUN), evaluations(full))
@@ -293,13 +293,14 @@ def test_an_edited_manifest_is_refused_and_the_run_starts_over(killed_results, t
 
 
 def test_a_payload_planted_in_a_run_s_checkpoint_is_refused_not_run_and_the_run_starts_over(killed_results, tmp_path):
-    """A ``__reduce__`` payload in state.pkl, every hash made to match: the rerun refuses it, naming it, unrun."""
+    """A node that would run a command in the state's JSON, every hash made to match: the rerun refuses it, unrun."""
     results, marker = tmp_path / "results", tmp_path / "ran"
     shutil.copytree(killed_results, results)
-    plant_in_state(results / RUN / CHECKPOINTS_DIR, lambda state: state["logger"]["values"].update(planted=Payload(marker)))
+    checkpoints = results / RUN / CHECKPOINTS_DIR
+    plant_in_state(checkpoints, lambda state: entry(state, "action_noise").__setitem__(1, payload_node(marker)))
     compare.main(grid_args(results))
     info = json.loads((results / RUN / RUN_FILE).read_text())
     assert info["status"] == "ok" and "resumed" not in info
-    refused = "checkpoint_200/state.pkl refers to posix.system, which an exact checkpoint never holds"
+    refused = "checkpoint_200/state.json is not a state this format writes (it names the named tuple 'posix:system'"
     assert refused in info["checkpoint_refused"]
     assert not marker.exists()
