@@ -27,13 +27,15 @@ format requires, the replay buffer's chain against its position, every file agai
 does not match, and refuses a folder with a symbolic link anywhere below it (:func:`refuse_links`).
 
 **Loading runs no code from the folder.** The hashes detect damage and mix-ups, not forgery: whoever can write the
-folder can re-hash it. So a checkpoint holds no pickle. The run's state (generators, envs wrapper by wrapper, a
-MuJoCo env's ``MjData`` as its arrays, noise, logger, callbacks, and the model zip's entries that SB3 would pickle:
-spaces, schedules, classes, ``_last_obs``) is JSON with an ``.npz`` of plain arrays (:mod:`sb3_meso.state_format`),
-read with ``allow_pickle=False``; classes are named from fixed lists and rebuilt without calling their constructor;
-the model zip keeps SB3's parameters and optimizer states, which SB3 reads with ``weights_only=True``. A state the
-format cannot store (a wrapper holding another kind of object, a lambda schedule) is refused at the first checkpoint,
-naming it; a node it never writes, or a pickled zip entry, is refused at the resume before anything is resolved.
+folder can re-hash it. So nothing of a checkpoint goes through Python's unpickler. The run's state (generators,
+envs wrapper by wrapper, a MuJoCo env's ``MjData`` as its arrays, noise, logger, callbacks, and the model zip's
+entries that SB3 would pickle: spaces, schedules, classes, ``_last_obs``) is JSON with an ``.npz`` of plain arrays
+(:mod:`sb3_meso.state_format`), read with ``allow_pickle=False``; classes are named from fixed lists and rebuilt
+without calling their constructor; the model zip keeps SB3's parameters and optimizer states, which SB3 reads with
+``weights_only=True``. A state the format cannot store (a wrapper holding an object of another class) is refused
+at the first checkpoint, naming it; a model entry it cannot store (a lambda schedule) is asked for at the resume, as
+``custom_objects``; a node it never writes, or a pickled zip entry, is refused at the resume before anything is
+resolved.
 
 **Stages of one run.** ``ExactCheckpointCallback(..., pause_at=N)`` pauses the run at the first rollout start at or
 after step ``N``: it writes a checkpoint there and raises :class:`TrainingPaused` out of ``learn``. The run keeps the
@@ -379,9 +381,9 @@ def _apply_buffer_chunk(buffer: ReplayBuffer, path: Path) -> None:
 # --- the state, stored without pickle ---------------------------------------------------------------------------
 
 _WRITE_HINT = (
-    "an exact checkpoint stores arrays, numbers, generators and the plain objects of sb3_meso.state_format (no "
-    "pickle, so that a resume runs no code from the folder): checkpoint a run whose envs, wrappers, schedules and "
-    "noise hold only those"
+    "an exact checkpoint stores numbers, strings, arrays, lists, dicts, generators and the objects listed in "
+    "sb3_meso.state_format, without pickle, so that a resume runs no code from the folder: keep the state of an env "
+    "or wrapper of yours in those (a dict rather than an object of your own class)"
 )
 # A model zip's entry that SB3 would pickle, as an exact checkpoint writes it: the value is in STATE_FILE, or (code
 # of the user's, such as a lambda schedule) it is not stored and the load is given it (``custom_objects``)
@@ -967,7 +969,8 @@ def load_checkpoint(
         callback._chunks = list(buffer_meta["chunks"])
         callback._saved_pos = buffer.pos
     callback._saved_timesteps = manifest["num_timesteps"]
-    callback.resumes = _record_resume(Path(save_path), manifest["num_timesteps"], changed, {**switched, **moved})
+    given = sorted(custom_objects)
+    callback.resumes = _record_resume(Path(save_path), manifest["num_timesteps"], changed, {**switched, **moved}, given)
     callback._pending_restore = {"logger": state["logger"], "action_noise": state["action_noise"]}
     if state["rng_before_draw"] is not None:
         callback._pending_draw = (state["rng_before_draw"], state["rng"])
@@ -978,11 +981,16 @@ def load_checkpoint(
 
 
 def _record_resume(
-    save_path: Path, from_step: int, versions_changed: dict[str, Any], numerics_changed: dict[str, Any]
+    save_path: Path,
+    from_step: int,
+    versions_changed: dict[str, Any],
+    numerics_changed: dict[str, Any],
+    objects_given: list[str],
 ) -> list[dict[str, Any]]:
     """
     Add this resume to the run's ``resumes.json`` and return them all. It is exact when neither the versions nor the
-    numeric switches or instruction set (``numerics_changed``) differ from the checkpoint's.
+    numeric switches or instruction set (``numerics_changed``) differ from the checkpoint's; the model entries the
+    caller gave (``custom_objects``, ``objects_given``) are listed, being exact only if they are the run's.
     """
     resumes_path = save_path / RESUMES_FILE
     try:
@@ -1002,6 +1010,7 @@ def _record_resume(
             "exact": not versions_changed and not numerics_changed,
             "versions_changed": versions_changed,
             "numerics_changed": numerics_changed,
+            "objects_given": objects_given,
         }
     )
     write_file(resumes_path, json.dumps(resumes, indent=1).encode())

@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import collections
 import enum
+import functools
 import importlib
+import types
 from dataclasses import dataclass
 from typing import Any
 
@@ -229,8 +231,13 @@ class _Encoder:
             return {"named_tuple": _name(kind), "fields": self.encode(tuple(value), where)}
         if _name(kind) in OBJECT_CLASSES:
             return {"object": _name(kind), "attributes": self.encode(dict(vars(value)), f"{where} ({kind.__name__})")}
-        what = f"the class {_name(value)}" if isinstance(value, type) else f"a {_name(kind)}"
-        raise StateFormatError(f"{where} is {what}, which this format does not store (it stores no code)")
+        if isinstance(value, type):
+            what = f"the class {_name(value)}, which this format does not name (it names only the classes of its lists)"
+        elif isinstance(value, (types.FunctionType, types.MethodType, types.BuiltinFunctionType, functools.partial)):
+            what = f"a function ({_name(kind)}: code, such as a lambda or a closure), which this format does not store"
+        else:
+            what = f"a {_name(kind)}, which this format does not store"
+        raise StateFormatError(f"{where} is {what}")
 
 
 class _Decoder:

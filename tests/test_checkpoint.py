@@ -628,7 +628,7 @@ def test_a_payload_planted_in_the_model_zip_is_refused_and_not_run(killed_run, t
     assert not marker.exists()
 
 
-def test_no_file_of_a_checkpoint_is_a_pickle(killed_run):
+def test_a_checkpoint_is_json_plain_arrays_and_weights_only_tensors(killed_run):
     """The state is JSON, its arrays plain; the model zip holds JSON and the tensors torch reads weights-only."""
     checkpoint = checkpoint_dirs(killed_run)[-1]
     assert sorted(path.name for path in checkpoint.iterdir()) == ["arrays.npz", "manifest.json", "model.zip", "state.json"]
@@ -661,11 +661,14 @@ def test_a_closure_schedule_is_not_stored_and_resumes_given(tmp_path):
     with pytest.raises(
         CheckpointError,
         match=r"model.zip does not store \['learning_rate', 'lr_schedule'\] \(the model's 'learning_rate' is a "
-        r"builtins:function, .*custom_objects=\{'learning_rate': \.\.\., 'lr_schedule': \.\.\.\}",
+        r"function \(builtins:function: code, .*custom_objects=\{'learning_rate': \.\.\., 'lr_schedule': \.\.\.\}",
     ):
         load_checkpoint(tmp_path / "run", MeSO, new_env("Pendulum-v1"))
     given = dict(learning_rate=schedule, lr_schedule=schedule)
     assert_same_run(full, resume(tmp_path / "run", MeSO, new_env("Pendulum-v1"), custom_objects=given))
+    # Exact only if the given objects are the run's, which no check sees: the record lists them
+    (record,) = json.loads((tmp_path / "run" / RESUMES_FILE).read_text())
+    assert record["exact"] and record["objects_given"] == ["learning_rate", "lr_schedule"]
 
 
 def test_the_zoo_s_schedule_and_activation_resume_without_any_unpickling(tmp_path, monkeypatch):
@@ -724,7 +727,7 @@ def test_an_env_whose_state_the_format_cannot_store_is_refused_at_the_first_chec
     with pytest.raises(
         CheckpointError,
         match=r"the state of _WrapperWithOpaqueState\['attributes'\]\['opaque'\] is a test_checkpoint:_Opaque, which "
-        r"this format does not store \(it stores no code\); an exact checkpoint stores arrays",
+        r"this format does not store; an exact checkpoint stores numbers, .*a dict rather than an object of your own",
     ):
         model.learn(TOTAL, callback=ExactCheckpointCallback(tmp_path / "checkpoints", FREQ))
     assert model.num_timesteps == 0 and not checkpoint_dirs(tmp_path / "checkpoints")

@@ -103,9 +103,9 @@ class _Opaque:
 @pytest.mark.parametrize(
     "value, message",
     [
-        (lambda progress: progress, r"the value\['f'\] is a builtins:function, which this format does not store"),
+        (lambda progress: progress, r"the value\['f'\] is a function \(builtins:function: code, such as a lambda or"),
         (_Opaque(), r"the value\['f'\] is a test_state_format:_Opaque"),
-        (_Opaque, r"the value\['f'\] is the class test_state_format:_Opaque"),
+        (_Opaque, r"the value\['f'\] is the class test_state_format:_Opaque, which this format does not name"),
         (np.array([object()]), r"the value\['f'\] is an array of dtype object"),
         ({1, 2}, r"the value\['f'\] is a builtins:set"),
         (th.zeros(2, requires_grad=True), r"the value\['f'\] is a Tensor on cpu, not a plain CPU tensor"),
