@@ -116,8 +116,8 @@ def _stopped_attempt(checkpoint_path: Path, stages: list[dict[str, Any]]) -> dic
     try:
         reached, last_alive = int(reached_path.read_text()), reached_path.stat().st_mtime
     except (OSError, ValueError):  # stopped before step 100 of the attempt, or in the middle of the write
-        reached, last_alive = from_step, started
-    if reached < from_step:  # a reached file of an earlier attempt
+        reached = -1
+    if reached < from_step:  # none, or a reached file of an earlier attempt: nothing of this one is known
         reached, last_alive = from_step, started
     return {
         "from_step": from_step,
