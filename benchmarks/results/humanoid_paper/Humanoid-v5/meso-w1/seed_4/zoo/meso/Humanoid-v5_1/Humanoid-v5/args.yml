@@ -1,0 +1,33 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - meso
+  - - checkpoint_dir
+    - ''
+  - - checkpoint_freq
+    - 5000
+  - - device
+    - auto
+  - - env_id
+    - Humanoid-v5
+  - - eval_freq
+    - 10000
+  - - hyperparams
+    - !!python/tuple
+      - !!python/tuple
+        - alpha_prime_weight
+        - 1
+      - !!python/tuple
+        - learning_starts
+        - 10000
+  - - n_eval_episodes
+    - 10
+  - - n_threads
+    - 1
+  - - n_timesteps
+    - 1000000
+  - - save_model
+    - false
+  - - seed
+    - 4
+  - - tensorboard
+    - false

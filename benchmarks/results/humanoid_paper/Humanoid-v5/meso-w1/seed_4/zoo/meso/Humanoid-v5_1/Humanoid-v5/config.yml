@@ -1,0 +1,33 @@
+!!python/object/apply:collections.OrderedDict
+- - - alpha_prime_schedule
+    - linear
+  - - alpha_prime_weight
+    - 1
+  - - batch_size
+    - 256
+  - - beta
+    - 0.7
+  - - buffer_size
+    - 1000000
+  - - ent_coef
+    - auto
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - learning_rate
+    - 0.0003
+  - - learning_starts
+    - 10000
+  - - n_ratio_samples
+    - 2
+  - - n_timesteps
+    - 1000000.0
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[256, 256], activation_fn=nn.ReLU)
+  - - tau
+    - 0.005
+  - - train_freq
+    - 1
